@@ -1,8 +1,8 @@
 """Bench: PLC Modbus poll round trip and command-bit -> event latency; then the robot figures.
 
-PlcSim and PlcClient share one process and event loop, over loopback TCP (and Modbus
-RTU over a socat pty pair when socat is installed), with the default config (20 ms
-poll). Latency is from the moment the simulated PLC sets a command bit to the
+PlcSim (in the event loop) and PlcClient (its poll thread) share one process, over
+loopback TCP (and Modbus RTU over a socat pty pair when socat is installed), with the
+default config (20 ms poll). Latency is from the moment the simulated PLC sets a command bit to the
 `CommandEdge` time stamp in cellctl; bits are set at a random phase of the poll.
 Target: p99 < 2 poll periods. Run: `python bench/io.py`.
 """

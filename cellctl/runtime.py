@@ -635,7 +635,7 @@ class CellRuntime:
     async def _supervise(self, watchdog: WatchdogFeeder, period: float) -> None:
         """Feed the watchdog only while the PLC poll loop advances (polls, reconnect
         attempts and backoff all count) and every runtime task lives: a hung loop, a poll
-        stuck on an await or a dead task starves it."""
+        thread stuck in a request or a dead task starves it."""
         polls = self.plc.polls
         while True:
             await asyncio.sleep(period)

@@ -117,7 +117,7 @@ def watchdog_interval(environ: Mapping[str, str] | None = None) -> float | None:
 class WatchdogFeeder:
     """Pings the watchdog every `interval / 2` only if the control loop called `progress()`.
 
-    A hung event loop, or a poll loop stuck on an await, then stops the pings and
+    A hung event loop, or a PLC poll thread stuck in a request, then stops the pings and
     systemd kills and restarts the service after `WatchdogSec`. With `interval`
     None (no watchdog) `run()` returns at once and `progress()` costs one store.
     """

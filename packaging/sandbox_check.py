@@ -27,7 +27,7 @@ UNIT = Path(__file__).with_name("cellctl.service")
 PROBE = """
 import asyncio, numpy as np
 import cellctl.config, cellctl.transform, cellctl.logs, cellctl.systemd, cellctl.runtime
-import pydantic, pymodbus.client, serial, structlog, transitions, mcap.writer
+import pydantic, pymodbus.framer, serial, structlog, transitions, mcap.writer
 import qtm_rt, natnet, zstandard
 u, s, vt = np.linalg.svd(np.random.default_rng(0).normal(size=(300, 300)))
 async def serve():

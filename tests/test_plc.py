@@ -7,15 +7,14 @@ import ast
 import asyncio
 import contextlib
 import math
-import os
 import re
-import shutil
 import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
-from collections.abc import AsyncIterator, Iterator
+from collections.abc import AsyncIterator
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -309,26 +308,6 @@ async def test_sim_answers_only_fc3_and_fc16_and_keeps_command_block_read_only(
         raw.close()
 
 
-@pytest.fixture
-def pty_pair(tmp_path: Path) -> Iterator[tuple[str, str]]:
-    if shutil.which("socat") is None:
-        pytest.skip("socat is not installed: cannot make the pty pair for the RTU test")
-    a, b = str(tmp_path / "plc-a"), str(tmp_path / "plc-b")
-    proc = subprocess.Popen(
-        ["socat", "-d", "-d", f"pty,raw,echo=0,link={a}", f"pty,raw,echo=0,link={b}"],
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-    )
-    try:
-        deadline = time.monotonic() + 5.0
-        while not (os.path.exists(a) and os.path.exists(b)):
-            assert time.monotonic() < deadline, "socat made no pty pair within 5 s"
-            time.sleep(0.02)
-        yield a, b
-    finally:
-        proc.terminate()
-        proc.wait(timeout=5)
-
-
 async def test_rtu_over_a_pty_pair(pty_pair: tuple[str, str]) -> None:
     client_end, plc_end = pty_pair
     # Linux ptys refuse parity bits (EINVAL), so the link here is 8N1, not the 8E1 default
@@ -477,3 +456,56 @@ async def test_polls_advance_while_reconnecting_with_a_long_backoff() -> None:
         before = client.polls
         await asyncio.sleep(0.6)  # at most one connection attempt in here
         assert client.polls - before >= 2, "waiting out a backoff is progress, not a hang"
+
+
+# --- the poll thread: closing ----------------------------------------------------------------
+
+
+def _poll_threads() -> list[threading.Thread]:
+    return [t for t in threading.enumerate() if t.name == "plc-poll"]
+
+
+async def test_close_ends_the_poll_thread_at_once_and_nothing_follows(sim: PlcSim) -> None:
+    client = PlcClient(tcp_config(sim))
+    await client.start()
+    await expect(client, PlcRestored)
+    await expect(client, SafetyChanged)
+    started = time.monotonic()
+    await client.close()
+    assert time.monotonic() - started < client.cfg.poll_period + client.cfg.request_timeout + 0.2
+    assert _poll_threads() == []
+    assert not client.connected and client.safety == SAFETY_NONE
+    heartbeat = sim.pc_heartbeat
+    sim.set_command_bits(0)
+    await asyncio.sleep(0.05)
+    sim.set_command_bits(Command.START)
+    await asyncio.sleep(0.2)
+    assert sim.pc_heartbeat == heartbeat, "no poll after close"
+    assert client.events.empty()
+
+
+async def test_close_does_not_wait_out_a_reconnect_backoff() -> None:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]  # nothing listens here
+    cfg = PlcConfig(port=port, **(FAST | {"reconnect_min": 5.0, "reconnect_max": 5.0}))
+    client = PlcClient(cfg)
+    await client.start()
+    await expect(client, PlcLost)
+    started = time.monotonic()
+    await client.close()
+    assert time.monotonic() - started < 1.0, "a 5 s backoff must not hold up close()"
+    assert _poll_threads() == []
+
+
+async def test_a_poll_thread_that_dies_reads_as_a_lost_plc(sim: PlcSim, client: PlcClient) -> None:
+    def broken(seconds: float) -> None:
+        raise RuntimeError("a bug in the backoff")
+
+    client._wait_backoff = broken  # type: ignore[method-assign]
+    await sim.stop()  # the link drops, then the backoff fails
+    await expect(client, PlcLost)  # the link drop
+    died = await expect(client, PlcLost)
+    assert "the PLC poll thread ended" in died.reason and "a bug in the backoff" in died.reason
+    assert not client.connected and client.safety == SAFETY_NONE
+    assert _poll_threads() == []

@@ -5,12 +5,10 @@ from __future__ import annotations
 import asyncio
 import math
 import os
-import shutil
 import socket
 import time
 import tty
 from collections.abc import AsyncIterator, Awaitable, Callable
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -428,23 +426,15 @@ async def _serial_round_trip(device: str) -> None:
         await client.close()
 
 
-@pytest.mark.skipif(shutil.which("socat") is None, reason="socat is not installed")
-async def test_serial_over_a_socat_pty_pair(tmp_path: Path) -> None:
-    a, b = tmp_path / "a", tmp_path / "b"
-    socat = await asyncio.create_subprocess_exec(
-        "socat", "-d", "-d", f"pty,raw,echo=0,link={a}", f"pty,raw,echo=0,link={b}",
-        stderr=asyncio.subprocess.DEVNULL,
-    )  # fmt: skip
+async def test_serial_over_a_socat_pty_pair(pty_pair: tuple[str, str]) -> None:
+    a, b = pty_pair
     sim = RobotSim(speed_scale=20.0)
     try:
-        await wait_until(lambda: a.exists() and b.exists())
-        await sim.start_serial(str(b))
-        await _serial_round_trip(str(a))
+        await sim.start_serial(b)
+        await _serial_round_trip(a)
         assert sent_lines(sim, "MOVE") and sent_lines(sim, "PING")
     finally:
         await sim.stop()
-        socat.terminate()
-        await socat.wait()
 
 
 async def test_serial_on_the_simulators_own_pty() -> None:

@@ -7,6 +7,7 @@ import asyncio
 import io
 import json
 import re
+import threading
 from collections.abc import AsyncIterator, Awaitable, Callable
 from pathlib import Path
 from typing import Any
@@ -504,6 +505,7 @@ async def test_watchdog_is_fed_while_the_plc_poll_loop_turns_even_when_the_plc_i
     feeder = CountingFeeder()
     rt = CellRuntime(cfg, state_dir=tmp_path / "state", log_dir=tmp_path / "logs",
                      watchdog=feeder)
+    released = threading.Event()
     await rt.start()
     try:
         await until(lambda: rt.plc.connected, "PLC up")
@@ -516,13 +518,14 @@ async def test_watchdog_is_fed_while_the_plc_poll_loop_turns_even_when_the_plc_i
         await sims.plc.start()
         await until(lambda: rt.plc.connected, "PLC back")
 
-        async def hang() -> None:  # a Modbus request that never returns
-            await asyncio.get_running_loop().create_future()
+        def hang() -> None:  # a Modbus request that never returns (until the test ends)
+            released.wait()
 
         rt.plc._poll = hang  # type: ignore[method-assign]
         await asyncio.sleep(0.2)
         assert await progress_in(feeder, 0.5) == 0, "a hung poll loop must starve the watchdog"
     finally:
+        released.set()
         await rt.close()
         await sims.stop()
 

@@ -10,17 +10,15 @@ cell states: `state` and `status` are numbers the runtime hands it.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import math
+import threading
 import time
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import structlog
-from pymodbus import FramerType, ModbusException
-from pymodbus.client import AsyncModbusSerialClient, AsyncModbusTcpClient
-from pymodbus.client.base import ModbusBaseClient
-from pymodbus.exceptions import ModbusIOException
 
 from cellctl.config import PlcConfig
 from cellctl.contract import (
@@ -39,6 +37,7 @@ from cellctl.contract import (
     Safety,
 )
 from cellctl.io.backoff import Backoff
+from cellctl.io.modbus_link import ModbusLink, ModbusLinkError, open_link
 from cellctl.transform import Oat
 
 log = structlog.get_logger()
@@ -142,7 +141,14 @@ class _LinkError(Exception):
 
 
 class PlcClient:
-    """Polls the PLC, emits `PlcEvent`s on `events`, writes the status block back."""
+    """Polls the PLC, emits `PlcEvent`s on `events`, writes the status block back.
+
+    The poll runs in a thread of its own with blocking Modbus transactions
+    (cellctl.io.modbus_link): 50 polls a second through the event loop cost more CPU than
+    the whole rest of the idle controller. The loop sees the driver through single
+    attributes the thread replaces (`safety`, `connected`, `polls`) and through `events`,
+    which reach the loop that called `start()` in the order the thread emitted them.
+    """
 
     def __init__(self, cfg: PlcConfig) -> None:
         self.cfg = cfg
@@ -157,20 +163,21 @@ class PlcClient:
         self._pc_heartbeat = 0
         self._ack = 0
         self._prev_cmd = 0  # command bits of the previous poll
-        self._safety = SAFETY_NONE
+        self._safety = SAFETY_NONE  # as last read, healthy or not
+        self._live_safety = SAFETY_NONE  # what `safety` shows: all false while not healthy
         self._reported_safety = SAFETY_NONE
         self._valve_code = 0
         self._hb_value: int | None = None
         self._hb_changed_at: float | None = None  # None: no change seen since connect
         self._healthy = False
         self._reported = False  # any PlcLost/PlcRestored sent yet
+        self._first_contact_by = math.inf  # PlcLost if nothing was reported by then
         self._last_error = "no connection attempt yet"
         self._backoff = Backoff(cfg.reconnect_min, cfg.reconnect_max)
-        self._client: ModbusBaseClient | None = None
-        self._task: asyncio.Task[None] | None = None
-        self._first_check: asyncio.TimerHandle | None = None
-        self._closing = asyncio.Event()
-        self._wake: asyncio.Future[None] | None = None  # the pause in progress
+        self._link: ModbusLink | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._thread: threading.Thread | None = None
+        self._closing = threading.Event()
 
     @property
     def where(self) -> str:
@@ -187,7 +194,7 @@ class PlcClient:
     @property
     def safety(self) -> Safety:
         """Latest safety bits; all false while the PLC is lost."""
-        return self._safety if self._healthy else SAFETY_NONE
+        return self._live_safety
 
     @property
     def valve_code(self) -> int:
@@ -199,29 +206,27 @@ class PlcClient:
         return self._healthy
 
     async def start(self) -> None:
-        """Start polling in the background; PlcLost follows if not healthy within the watchdog."""
-        loop = asyncio.get_running_loop()
-        self._task = loop.create_task(self._run(), name="plc-poll")
-        self._first_check = loop.call_later(self.cfg.watchdog, self._check_first_contact)
+        """Start polling; PlcLost follows if the PLC is not healthy within the watchdog."""
+        self._loop = asyncio.get_running_loop()
+        self._first_contact_by = time.monotonic() + self.cfg.watchdog
+        self._thread = threading.Thread(target=self._thread_main, name="plc-poll", daemon=True)
+        self._thread.start()
 
     async def close(self) -> None:
-        """Stop polling and drop the link (no PlcLost for a deliberate close)."""
-        if self._first_check:
-            self._first_check.cancel()
-        # Let a request in flight finish rather than cancel it: a cancelled request makes
-        # pymodbus log an error for the late answer. Cancel only if that takes too long.
+        """Stop polling and drop the link (no PlcLost for a deliberate close).
+
+        A request in flight ends within its timeout; the poll thread then closes the link.
+        """
         self._closing.set()
-        if self._wake is not None and not self._wake.done():
-            self._wake.set_result(None)
-        if self._task:
-            try:
-                await asyncio.wait_for(asyncio.shield(self._task), 2 * self.cfg.request_timeout)
-            except TimeoutError:
-                self._task.cancel()
-                await asyncio.gather(self._task, return_exceptions=True)
-            self._task = None
-        self._drop_client()
+        thread, self._thread = self._thread, None
+        if thread is not None:
+            give_up = time.monotonic() + 2 * self.cfg.request_timeout + self.cfg.poll_period
+            while thread.is_alive() and time.monotonic() < give_up:
+                await asyncio.sleep(0.005)
+            if thread.is_alive():
+                log.error("plc_poll_thread_hangs", where=self.where)
         self._healthy = False
+        self._live_safety = SAFETY_NONE
 
     async def next_event(self) -> PlcEvent:
         return await self.events.get()
@@ -230,103 +235,101 @@ class PlcClient:
         """Show this to the PLC; written at the next poll if it differs from what is there."""
         self._status = status
 
-    # -- the poll loop --------------------------------------------------------------------
+    # -- the poll thread ------------------------------------------------------------------
 
-    async def _run(self) -> None:
+    def _thread_main(self) -> None:
+        """A poll thread that dies of a driver bug must read as a lost PLC, never as a PLC
+        whose last safety bits still hold."""
+        try:
+            self._run()
+        except BaseException as err:
+            log.exception("plc_poll_thread_died", where=self.where)
+            self._lost(f"the PLC poll thread ended: {err!r}", time.monotonic())
+
+    def _run(self) -> None:
         while not self._closing.is_set():
             try:
-                await self._connect()
-                await self._poll_forever()
+                self._connect()
+                self._poll_forever()
             except _LinkError as err:
                 self._link_down(str(err))
             except Exception as err:  # a driver bug must still read as a lost PLC, not a hang
                 log.exception("plc_driver_error", where=self.where)
                 self._link_down(f"internal error in the PLC driver: {err!r}")
-            self._drop_client()
-            await self._wait_backoff(self._backoff.next_delay())
+            self._drop_link()
+            self._wait_backoff(self._backoff.next_delay())
+        self._drop_link()
 
-    async def _wait_backoff(self, seconds: float) -> None:
+    def _wait_backoff(self, seconds: float) -> None:
         """Wait before reconnecting: a lost PLC is a handled fault, so this counts as turns."""
-        end = asyncio.get_running_loop().time() + seconds
+        end = time.monotonic() + seconds
         while not self._closing.is_set():
-            left = end - asyncio.get_running_loop().time()
+            left = end - time.monotonic()
             if left <= 0:
                 return
-            await self._pause(min(left, BACKOFF_TICK))
+            self._pause(min(left, BACKOFF_TICK), until_closed=True)
             self.polls += 1
 
-    async def _pause(self, seconds: float) -> None:
-        """Sleep, but wake at once when closing (a bare timer: this runs 50 times a second)."""
-        if self._closing.is_set():
-            return
-        loop = asyncio.get_running_loop()
-        self._wake = wake = loop.create_future()
-        timer = loop.call_later(seconds, _wake_up, wake)
-        try:
-            await wake
-        finally:
-            timer.cancel()
-            self._wake = None
+    def _pause(self, seconds: float, *, until_closed: bool = False) -> None:
+        """Sleep; report a PLC never seen healthy by its deadline.
 
-    async def _connect(self) -> None:
-        c = self.cfg
-        client: ModbusBaseClient
-        # retries=0 and no pymodbus reconnect: this driver owns failure handling and backoff
-        if c.transport == "tcp":
-            client = AsyncModbusTcpClient(
-                c.host, port=c.port, timeout=c.request_timeout, retries=0, reconnect_delay=0
-            )
+        Between polls a plain sleep: it is short (one poll period), and at 50 Hz
+        threading.Event.wait costs a third of a percent of a core more (bench/cycle.py on
+        the 2-core reference VM). A backoff tick waits on the closing event instead, so that
+        close() does not wait it out.
+        """
+        if not self._reported:
+            left = self._first_contact_by - time.monotonic()
+            if left <= 0:
+                reason = f"no healthy PLC within the watchdog after start: {self._last_error}"
+                self._lost(reason, time.monotonic())
+            else:
+                seconds = min(seconds, left)
+        if until_closed:
+            self._closing.wait(seconds)
         else:
-            client = AsyncModbusSerialClient(
-                c.serial_port,
-                framer=FramerType.RTU,
-                baudrate=c.baudrate,
-                bytesize=c.bytesize,
-                parity=c.parity,
-                stopbits=c.stopbits,
-                timeout=c.request_timeout,
-                retries=0,
-                reconnect_delay=0,
-            )
-        self._client = client
+            time.sleep(seconds)
+
+    def _connect(self) -> None:
         self.polls += 1
-        if not await client.connect():
-            raise _LinkError(f"cannot connect to {self.where}")
+        try:
+            self._link = open_link(self.cfg, self.where)
+        except OSError as err:
+            raise _LinkError(f"cannot connect to {self.where}: {err}") from None
         log.debug("plc_connected", where=self.where)
         self._ack = 0
         self._written = None  # rewrite the whole block, clearing a stale ack
         self._hb_value = None
         self._hb_changed_at = None
 
-    def _drop_client(self) -> None:
-        if self._client is not None:
-            self._client.close()
-            self._client = None
+    def _drop_link(self) -> None:
+        if self._link is not None:
+            self._link.close()
+            self._link = None
 
-    async def _poll_forever(self) -> None:
-        loop = asyncio.get_running_loop()
-        due = loop.time()
+    def _poll_forever(self) -> None:
+        due = time.monotonic()
         while not self._closing.is_set():
-            await self._poll()
+            self._poll()
             due += self.cfg.poll_period
-            now = loop.time()
+            now = time.monotonic()
             if due < now:  # overran: keep the period, skip the missed slots
                 due = now
-            await self._pause(due - now)
+            self._pause(due - now)
 
-    async def _poll(self) -> None:
+    def _poll(self) -> None:
         t0 = time.monotonic()
-        regs = await self._read()
+        command, safety_word, valve_code, heartbeat = self._read()
         t = time.monotonic()
-        command, safety_word, valve_code, heartbeat = regs
-        self._watch_heartbeat(heartbeat, t)
         self._valve_code = valve_code
         self._safety = Safety.from_register(safety_word)
+        self._watch_heartbeat(heartbeat, t)
         bits = command & ALL_COMMANDS
         # Edges count only while healthy, against the previous poll. Healthy needs a heartbeat
         # change, so two polls after (re)connect at least: a bit high at connect, or one that
         # rose while the PLC was lost, has been seen and counts only after it was seen at 0.
         if self._healthy:
+            self._live_safety = self._safety  # before the event: the loop may read it at once
             if self._safety != self._reported_safety:
                 self._emit(SafetyChanged(self._safety, self._reported_safety, t))
                 self._reported_safety = self._safety
@@ -339,7 +342,7 @@ class PlcClient:
         self._prev_cmd = bits
         self._ack &= bits  # the PLC dropped its bit: drop the ack (phase four)
         self._pc_heartbeat = (self._pc_heartbeat + 1) & 0xFFFF
-        await self._write()
+        self._write()
         self.round_trips.append(time.monotonic() - t0)
         self.polls += 1
 
@@ -350,6 +353,7 @@ class PlcClient:
         fresh = self._hb_changed_at is not None and t - self._hb_changed_at <= self.cfg.watchdog
         if fresh and not self._healthy:
             self._healthy = True
+            self._live_safety = self._safety
             self._backoff.reset()
             self._reported = True
             log.info("plc_restored", where=self.where)
@@ -359,28 +363,14 @@ class PlcClient:
         elif not fresh:
             self._last_error = f"the {self._heartbeat_name} is not changing"
 
-    async def _read(self) -> list[int]:
-        client = self._live_client()
-        address = self.cfg.command_base
+    def _read(self) -> list[int]:
         try:
-            rr = await client.read_holding_registers(
-                address, count=COMMAND_BLOCK_SIZE, device_id=self.cfg.unit_id
-            )
-        except (ModbusException, OSError, TimeoutError) as err:
-            raise _LinkError(
-                f"read of registers {address}..{address + 3} failed: {self._why(err)}"
-            ) from None
-        if rr.isError():
-            raise _LinkError(
-                f"PLC refused the read of registers {address}..{address + 3}: "
-                f"Modbus exception {rr.exception_code}"
-            )
-        if len(rr.registers) != COMMAND_BLOCK_SIZE:
-            raise _LinkError(f"PLC answered {len(rr.registers)} registers, expected 4")
-        return list(rr.registers)
+            return self._live_link().read_holding_registers(
+                self.cfg.command_base, COMMAND_BLOCK_SIZE)
+        except ModbusLinkError as err:
+            raise _LinkError(str(err)) from None
 
-    async def _write(self) -> None:
-        client = self._live_client()
+    def _write(self) -> None:
         wanted = (self._status, self._ack)
         if wanted != self._written:
             address = self.cfg.status_base
@@ -389,26 +379,15 @@ class PlcClient:
             address = self.cfg.status_base + REG_PC_HEARTBEAT
             values = [self._pc_heartbeat]
         try:
-            rr = await client.write_registers(address, values, device_id=self.cfg.unit_id)
-        except (ModbusException, OSError, TimeoutError) as err:
-            why = self._why(err)
-            raise _LinkError(f"write of registers from {address} failed: {why}") from None
-        if rr.isError():
-            raise _LinkError(
-                f"PLC refused the write of {len(values)} registers at {address}: "
-                f"Modbus exception {rr.exception_code}"
-            )
+            self._live_link().write_registers(address, values)
+        except ModbusLinkError as err:
+            raise _LinkError(str(err)) from None
         self._written = wanted
 
-    def _why(self, err: Exception) -> str:
-        if isinstance(err, ModbusIOException):  # pymodbus' word for no (valid) answer
-            return f"no valid answer within {self.cfg.request_timeout} s"
-        return str(err) or type(err).__name__
-
-    def _live_client(self) -> ModbusBaseClient:
-        if self._client is None or not self._client.connected:
+    def _live_link(self) -> ModbusLink:
+        if self._link is None:
             raise _LinkError(f"connection to {self.where} closed")
-        return self._client
+        return self._link
 
     # -- health reporting -----------------------------------------------------------------
 
@@ -421,20 +400,15 @@ class PlcClient:
 
     def _lost(self, reason: str, t: float) -> None:
         self._healthy = False
+        self._live_safety = SAFETY_NONE
         self._reported = True
         self._reported_safety = SAFETY_NONE
         log.warning("plc_lost", reason=reason, where=self.where)
         self._emit(PlcLost(reason, t))
 
-    def _check_first_contact(self) -> None:
-        if not self._reported:
-            reason = f"no healthy PLC within the watchdog after start: {self._last_error}"
-            self._lost(reason, time.monotonic())
-
     def _emit(self, event: PlcEvent) -> None:
-        self.events.put_nowait(event)
-
-
-def _wake_up(wake: asyncio.Future[None]) -> None:
-    if not wake.done():
-        wake.set_result(None)
+        """Hand the event to the loop; nothing after a deliberate close."""
+        if self._loop is None or self._closing.is_set():
+            return
+        with contextlib.suppress(RuntimeError):  # the loop is already closed
+            self._loop.call_soon_threadsafe(self.events.put_nowait, event)
