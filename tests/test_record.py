@@ -353,6 +353,22 @@ def test_a_cycle_end_is_on_disk_without_waiting_for_the_flush(tmp_path: Path,
         assert found == [{"cycle_id": "c1", "result": "ok"}]
 
 
+def test_an_idle_writer_sleeps_to_its_tick_and_the_next_event_wakes_it(
+        tmp_path: Path, config: CellConfig) -> None:
+    """With nothing to write the writer stops its 0.1 s rounds (CPU of an idle cell); the
+    first event after that wakes it, so events still go out at once, not at the tick."""
+    with Recorder(tmp_path, metadata(config), flush_seconds=3600.0) as recorder:
+        time.sleep(0.3)  # idle: the writer dozes
+        for n in range(1, 4):
+            written = recorder.stats.written
+            recorder.transition("c1", "Calibrated", "Measuring", f"start {n}")
+            deadline = time.monotonic() + 2.0  # far below the hour to the tick
+            while recorder.stats.written == written:
+                assert time.monotonic() < deadline, f"event {n} waits for the tick"
+                time.sleep(0.01)
+            time.sleep(0.3)
+
+
 def test_nan_markers_are_recorded_as_null_and_read_back_as_nan(tmp_path: Path,
                                                               config: CellConfig) -> None:
     with Recorder(tmp_path, metadata(config)) as recorder:

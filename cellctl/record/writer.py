@@ -222,6 +222,11 @@ class Recorder:
         self._queue: deque[Item] = deque()
         self._queue_size = queue_size
         self._wake = threading.Event()
+        #: the writer's last round found the queue empty: it sleeps to its next tick and the
+        #: next put wakes it (an idle cell costs no rounds; one that records, rounds of
+        #: _COALESCE_SECONDS). A put that races the writer falling asleep waits for the tick,
+        #: when the file is flushed anyway
+        self._dozing = False
         self._lock = threading.Lock()
         self._thread: threading.Thread | None = None
         self._closed = False
@@ -290,6 +295,9 @@ class Recorder:
             self._queue.append((topic, time.time_ns() if t_ns is None else t_ns, payload))
             with self._lock:
                 self.stats.queued += 1
+            if self._dozing:
+                self._dozing = False
+                self._wake.set()
             return
         self._count_drop(topic)
 
@@ -385,8 +393,10 @@ class Recorder:
         while True:
             # events gather for a round (one wake-up for many); end_cycle, drain and close
             # cut it short
-            self._wake.wait(min(_COALESCE_SECONDS, max(0.0, next_tick - time.monotonic())))
+            wait = max(0.0, next_tick - time.monotonic())
+            self._wake.wait(wait if self._dozing else min(_COALESCE_SECONDS, wait))
             self._wake.clear()
+            self._dozing = not pending
             while pending:  # everything queued, in one go
                 item = pop()
                 if item is _STOP:
