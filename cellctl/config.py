@@ -127,6 +127,9 @@ class PlcConfig(_Model):
     @model_validator(mode="after")
     def _consistent(self) -> PlcConfig:
         _check_reconnect(self.reconnect_min, self.reconnect_max)
+        if self.transport == "rtu" and self.unit_id == 0:
+            raise ValueError("unit_id 0 is the RTU broadcast address, which no PLC answers: "
+                             "use 1..247")
         if self.watchdog <= self.poll_period:
             raise ValueError(
                 f"watchdog ({self.watchdog} s) must be longer than poll_period "

@@ -11,6 +11,7 @@ from cellctl.config import (
     CellConfig,
     ConfigError,
     MarkerModel,
+    PlcConfig,
     example_config_path,
     layout_warnings,
     load_config,
@@ -148,6 +149,13 @@ def test_cross_field_checks(tmp_path: Path, old: str, new: str, expected: str) -
     text = _example_text()
     assert old in text
     assert expected in _problems(_write(tmp_path, text.replace(old, new, 1)))
+
+
+def test_rtu_refuses_the_broadcast_unit_id(tmp_path: Path) -> None:
+    text = _example_text().replace('transport = "tcp"', 'transport = "rtu"', 1)
+    assert "plc: unit_id 0 is the RTU broadcast address" in _problems(
+        _write(tmp_path, text.replace("unit_id = 1", "unit_id = 0", 1)))
+    assert PlcConfig(transport="tcp", unit_id=0).unit_id == 0  # a TCP gateway may want it
 
 
 def test_paper_method_needs_the_papers_labels(tmp_path: Path) -> None:

@@ -5,6 +5,9 @@ real peers on loopback TCP (scripted bytes) and over a socat pty pair (pymodbus'
 from __future__ import annotations
 
 import contextlib
+import itertools
+import os
+import select
 import socket
 import struct
 import threading
@@ -186,6 +189,17 @@ def test_a_wrong_answer_is_an_error_that_says_what_was_wrong(
     assert took < TIMEOUT + 0.5, "a request is bounded by its timeout"
 
 
+def test_a_write_answer_must_echo_address_and_count() -> None:
+    def answer(request: bytes) -> Answer:
+        return [(0.0, _mbap(int.from_bytes(request[:2], "big"), bytes.fromhex("1000680001")))]
+
+    with peer(answer) as (port, _):
+        link = link_to(port)
+        with pytest.raises(ModbusLinkError, match="echo 00680001, expected 00670001"):
+            link.write_registers(103, [7])
+        link.close()
+
+
 def test_an_answer_in_two_pieces_is_one_answer_and_the_deadline_still_holds() -> None:
     def in_pieces(first: float, rest: float) -> Responder:
         def answer(request: bytes) -> Answer:
@@ -253,3 +267,87 @@ async def test_rtu_link_reads_and_writes_the_pymodbus_server(pty_pair: tuple[str
             link.close()
     finally:
         await sim.stop()
+
+
+@contextlib.contextmanager
+def rtu_responder(path: str,
+                  answers: Callable[[bytes], bytes]) -> Iterator[list[tuple[str, float]]]:
+    """The PLC end of a pty pair, raw: reads each request whole, answers `answers(request)`;
+    notes when each request began to arrive and when each answer was written."""
+    fd = os.open(path, os.O_RDWR | os.O_NOCTTY)
+    log: list[tuple[str, float]] = []
+    stop = threading.Event()
+
+    def serve() -> None:
+        buffer = b""
+        while not stop.is_set():
+            ready, _, _ = select.select([fd], [], [], 0.05)
+            if not ready:
+                continue
+            chunk = os.read(fd, 256)
+            if not buffer:
+                log.append(("request", time.monotonic()))
+            buffer += chunk
+            size = 8 if buffer[1:2] == b"\x03" else 9 + buffer[6] if len(buffer) > 6 else 99
+            if len(buffer) >= size:
+                os.write(fd, answers(buffer[:size]))
+                log.append(("answer", time.monotonic()))
+                buffer = b""
+
+    thread = threading.Thread(target=serve, daemon=True)
+    thread.start()
+    try:
+        yield log
+    finally:
+        stop.set()
+        thread.join(2)
+        os.close(fd)
+
+
+def _rtu(pdu: object) -> bytes:
+    return FramerRTU(DecodePDU(is_server=True)).buildFrame(pdu)  # type: ignore[arg-type]
+
+
+def _rtu_answer(request: bytes) -> bytes:
+    if request[1] == 3:
+        return _rtu(ReadHoldingRegistersResponse(registers=[1, 2, 3, 4], dev_id=1))
+    return _rtu(WriteMultipleRegistersResponse(address=103, count=1, dev_id=1))
+
+
+def rtu_link(path: str) -> ModbusLink:
+    cfg = PlcConfig(transport="rtu", serial_port=path, parity="N", request_timeout=0.3)
+    return open_link(cfg, "pty")
+
+
+def test_rtu_keeps_the_line_silent_for_3_5_characters_between_frames(
+        pty_pair: tuple[str, str]) -> None:
+    client_end, plc_end = pty_pair
+    with rtu_responder(plc_end, _rtu_answer) as log:
+        link = rtu_link(client_end)
+        for _ in range(5):
+            assert link.read_holding_registers(0, 4) == [1, 2, 3, 4]
+            link.write_registers(103, [1])
+        link.close()
+    silence = 3.5 * 10 / 19200  # 8N1: 10 bits a character; 1.82 ms
+    gaps = [b - a for (what, a), (_, b) in itertools.pairwise(log) if what == "answer"]
+    assert len(gaps) == 9 and min(gaps) >= 0.9 * silence, gaps
+
+
+@pytest.mark.parametrize(("answer", "reason"), [
+    (lambda req: _rtu_answer(req)[:-1] + bytes([_rtu_answer(req)[-1] ^ 0xFF]), "CRC mismatch"),
+    (lambda req: _rtu(ReadHoldingRegistersResponse(registers=[1, 2, 3, 4], dev_id=2)),
+     "unit id 2, expected 1"),
+    (lambda req: _rtu(ExceptionResponse(3, exception_code=4, device_id=1)),
+     "PLC refused the read of registers 0..3: Modbus exception 4"),
+    (lambda req: b"", "no valid answer within 0.3 s"),
+])
+def test_rtu_answers_that_are_not_the_answer(pty_pair: tuple[str, str],
+                                             answer: Callable[[bytes], bytes],
+                                             reason: str) -> None:
+    client_end, plc_end = pty_pair
+    with rtu_responder(plc_end, answer):
+        link = rtu_link(client_end)
+        with pytest.raises(ModbusLinkError) as err:
+            link.read_holding_registers(0, 4)
+        link.close()
+    assert reason in str(err.value)

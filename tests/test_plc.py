@@ -461,19 +461,16 @@ async def test_polls_advance_while_reconnecting_with_a_long_backoff() -> None:
 # --- the poll thread: closing ----------------------------------------------------------------
 
 
-def _poll_threads() -> list[threading.Thread]:
-    return [t for t in threading.enumerate() if t.name == "plc-poll"]
-
-
 async def test_close_ends_the_poll_thread_at_once_and_nothing_follows(sim: PlcSim) -> None:
     client = PlcClient(tcp_config(sim))
     await client.start()
     await expect(client, PlcRestored)
     await expect(client, SafetyChanged)
+    thread = client._thread
     started = time.monotonic()
     await client.close()
     assert time.monotonic() - started < client.cfg.poll_period + client.cfg.request_timeout + 0.2
-    assert _poll_threads() == []
+    assert thread is not None and not thread.is_alive()
     assert not client.connected and client.safety == SAFETY_NONE
     heartbeat = sim.pc_heartbeat
     sim.set_command_bits(0)
@@ -481,6 +478,8 @@ async def test_close_ends_the_poll_thread_at_once_and_nothing_follows(sim: PlcSi
     sim.set_command_bits(Command.START)
     await asyncio.sleep(0.2)
     assert sim.pc_heartbeat == heartbeat, "no poll after close"
+    client._emit(PlcRestored(time.monotonic()))  # what a late thread would try
+    await asyncio.sleep(0)
     assert client.events.empty()
 
 
@@ -492,20 +491,103 @@ async def test_close_does_not_wait_out_a_reconnect_backoff() -> None:
     client = PlcClient(cfg)
     await client.start()
     await expect(client, PlcLost)
+    thread = client._thread
+    await asyncio.sleep(0.05)  # in the backoff now
     started = time.monotonic()
     await client.close()
-    assert time.monotonic() - started < 1.0, "a 5 s backoff must not hold up close()"
-    assert _poll_threads() == []
+    assert time.monotonic() - started < plc_modbus.BACKOFF_TICK / 2, "close waited for a tick"
+    assert thread is not None and not thread.is_alive()
 
 
-async def test_a_poll_thread_that_dies_reads_as_a_lost_plc(sim: PlcSim, client: PlcClient) -> None:
-    def broken(seconds: float) -> None:
-        raise RuntimeError("a bug in the backoff")
+# --- the health watch: a poll thread that stops is no PLC ----------------------------------
 
-    client._wait_backoff = broken  # type: ignore[method-assign]
-    await sim.stop()  # the link drops, then the backoff fails
-    await expect(client, PlcLost)  # the link drop
-    died = await expect(client, PlcLost)
-    assert "the PLC poll thread ended" in died.reason and "a bug in the backoff" in died.reason
-    assert not client.connected and client.safety == SAFETY_NONE
-    assert _poll_threads() == []
+
+async def test_a_stuck_poll_thread_reads_as_lost_at_once_and_is_reported(
+        sim: PlcSim, client: PlcClient) -> None:
+    released = threading.Event()
+    real_poll = client._poll
+
+    def stuck() -> None:  # a request that does not return (a driver bug, tcdrain, ...)
+        released.wait()
+
+    client._poll = stuck  # type: ignore[method-assign]
+    try:
+        stuck_since = time.monotonic()
+        async with asyncio.timeout(client.cfg.watchdog + 0.5):
+            while client.connected:  # the gate stops trusting the last reading ...
+                await asyncio.sleep(0.005)
+        assert client.safety == SAFETY_NONE
+        lost = await expect(client, PlcLost)  # ... and the loop reports it
+        assert "the PLC poll made no progress" in lost.reason
+        assert lost.t - stuck_since < client.cfg.watchdog + 2 * client._max_poll_time
+        client._poll = real_poll  # type: ignore[method-assign]
+    finally:
+        released.set()
+    await expect(client, PlcRestored)  # the thread goes on: the PLC is back
+    changed = await expect(client, SafetyChanged)
+    assert changed.safety == Safety(True, True, True) == client.safety
+
+
+async def test_a_name_lookup_that_hangs_is_bounded_and_named(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """A dead DNS server cannot run here: getaddrinfo is made to hang."""
+    monkeypatch.setattr(socket, "getaddrinfo", lambda *a, **k: time.sleep(3.0))
+    cfg = PlcConfig(host="plc.cell.invalid", port=502, **FAST)
+    started = time.monotonic()
+    async with running(cfg) as client:
+        lost = await expect(client, PlcLost)
+        assert "no answer to the name lookup of 'plc.cell.invalid' within 0.1 s" in lost.reason
+        assert time.monotonic() - started < cfg.watchdog + 0.3
+        before = client.polls
+        await asyncio.sleep(0.5)
+        assert client.polls > before, "the poll loop turns while the lookup hangs"
+
+
+async def test_a_host_name_is_looked_up(sim: PlcSim) -> None:
+    async with running(PlcConfig(host="localhost", port=sim.port, **FAST)) as client:
+        await expect(client, PlcRestored)
+
+
+def _break_once(client: PlcClient) -> list[str]:
+    """Make the next reconnect backoff raise (a bug outside a poll); return the calls."""
+    calls: list[str] = []
+    real = client._wait_backoff
+
+    def broken_once(seconds: float) -> None:
+        if not calls:
+            calls.append("raised")
+            raise RuntimeError("a bug in the backoff")
+        real(seconds)
+
+    client._wait_backoff = broken_once  # type: ignore[method-assign]
+    return calls
+
+
+async def test_a_failure_outside_a_poll_before_first_contact_is_a_lost_plc() -> None:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]  # nothing listens here
+    client = PlcClient(PlcConfig(port=port, **(FAST | {"watchdog": 2.0})))
+    calls = _break_once(client)
+    await client.start()
+    try:
+        lost = await expect(client, PlcLost, timeout=1.0)  # before the 2 s watchdog
+        assert lost.reason == (
+            "internal error in the PLC driver: RuntimeError('a bug in the backoff')")
+        assert calls == ["raised"]
+        before = client.polls
+        await asyncio.sleep(0.6)  # reconnect_max (0.2 s) later the poll thread goes on
+        assert client.polls > before
+    finally:
+        await client.close()
+
+
+async def test_the_poll_thread_outlives_a_failure_and_the_plc_comes_back(
+        sim: PlcSim, client: PlcClient) -> None:
+    calls = _break_once(client)
+    thread = client._thread
+    await sim.stop()
+    await expect(client, PlcLost)  # the link drop; the failure after it adds no second one
+    await sim.start()
+    await expect(client, PlcRestored, timeout=5.0)
+    assert calls == ["raised"] and thread is not None and thread.is_alive()

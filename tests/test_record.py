@@ -353,10 +353,11 @@ def test_a_cycle_end_is_on_disk_without_waiting_for_the_flush(tmp_path: Path,
         assert found == [{"cycle_id": "c1", "result": "ok"}]
 
 
-def test_an_idle_writer_sleeps_to_its_tick_and_the_next_event_wakes_it(
+def test_events_after_an_idle_stretch_are_written_at_once_not_at_the_tick(
         tmp_path: Path, config: CellConfig) -> None:
-    """With nothing to write the writer stops its 0.1 s rounds (CPU of an idle cell); the
-    first event after that wakes it, so events still go out at once, not at the tick."""
+    """With nothing to write the writer stops its 0.1 s rounds (the CPU of an idle cell is
+    in bench/cycle.py); the first event after that wakes it, so events do not wait for
+    the tick."""
     with Recorder(tmp_path, metadata(config), flush_seconds=3600.0) as recorder:
         time.sleep(0.3)  # idle: the writer dozes
         for n in range(1, 4):

@@ -16,11 +16,15 @@ cost more CPU than the whole rest of the idle controller. docs/plc.md has the fi
 
 from __future__ import annotations
 
+import contextlib
+import ipaddress
 import socket
 import struct
+import termios
+import threading
 import time
 from collections.abc import Sequence
-from typing import Protocol
+from typing import Any, Protocol
 
 import serial
 from pymodbus.framer import FramerRTU
@@ -37,7 +41,7 @@ RECV_SIZE = 512
 #: Modbus over serial line 2.5.1.1: above 19200 baud the silence between frames is fixed
 MIN_SILENCE = 0.00175
 #: a first read may start this late after the send (s) and still wait the full timeout
-SLACK = 0.02
+REQUEST_SLACK = 0.02
 _MBAP = struct.Struct(">HHHB")  # transaction id, protocol id (0), length, unit id
 
 
@@ -84,7 +88,8 @@ class ModbusLink:
             raise ModbusLinkError(f"{what} failed: no valid answer from {self._where} "
                                   f"(byte count {size} in an answer of {len(answer)} bytes)")
         if size != 2 * count:
-            raise ModbusLinkError(f"PLC answered {size // 2} registers, expected {count}")
+            raise ModbusLinkError(f"{what} failed: PLC answered {size // 2} registers, "
+                                  f"expected {count}")
         return list(struct.unpack_from(f">{count}H", answer, 2))
 
     def write_registers(self, address: int, values: Sequence[int]) -> None:
@@ -191,12 +196,16 @@ class _TcpWire:
     wait and no poll() before it, as a 50 Hz poll wants."""
 
     def __init__(self, host: str, port: int, timeout: float) -> None:
-        self._sock = socket.create_connection((host, port), timeout=timeout)
-        self._sock.settimeout(None)  # blocking; the kernel options below bound each call
-        self._sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDTIMEO, _timeval(timeout))
-        self._timeout = timeout
-        self._set_recv_timeout(timeout)
+        self._sock = _connect(host, port, timeout)
+        try:
+            self._sock.settimeout(None)  # blocking; the kernel options below bound each call
+            self._sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            _set_timeout(self._sock, socket.SO_SNDTIMEO, timeout)
+            self._timeout = timeout
+            self._set_recv_timeout(timeout)
+        except BaseException:
+            self._sock.close()
+            raise
 
     def send(self, data: bytes) -> None:
         try:
@@ -210,7 +219,7 @@ class _TcpWire:
         left = deadline - time.monotonic()
         if left <= 0:
             raise TimeoutError
-        shortened = left < self._timeout - SLACK
+        shortened = left < self._timeout - REQUEST_SLACK
         if shortened:
             self._set_recv_timeout(left)
         try:
@@ -228,13 +237,62 @@ class _TcpWire:
         self._sock.close()
 
     def _set_recv_timeout(self, seconds: float) -> None:
-        self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVTIMEO, _timeval(seconds))
+        _set_timeout(self._sock, socket.SO_RCVTIMEO, seconds)
 
 
-def _timeval(seconds: float) -> bytes:
-    """A struct timeval; never zero, which the kernel reads as "wait for ever"."""
+def _set_timeout(sock: socket.socket, option: int, seconds: float) -> None:
+    """Set a struct timeval option; never zero, which the kernel reads as "wait for ever".
+    Two longs, or two 64-bit fields where a 32-bit C library has a 64-bit time_t."""
     micros = max(1, round(seconds * 1e6))
-    return struct.pack("ll", micros // 1_000_000, micros % 1_000_000)
+    whole, part = divmod(micros, 1_000_000)
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, option, struct.pack("ll", whole, part))
+    except OSError:
+        sock.setsockopt(socket.SOL_SOCKET, option, struct.pack("qq", whole, part))
+
+
+def _connect(host: str, port: int, timeout: float) -> socket.socket:
+    """A connected socket within `timeout` in all: the name lookup (getaddrinfo has no
+    timeout of its own, and a dead DNS server must not hold the poll) and the attempts at
+    each address it gives, in its order. An IP address needs no lookup."""
+    deadline = time.monotonic() + timeout
+    error: OSError = ConnectionError(f"no address for {host!r}")
+    for family, address in _addresses(host, port, timeout):
+        left = deadline - time.monotonic()
+        if left <= 0:
+            raise TimeoutError(f"no connection to {host!r} within {timeout} s")
+        sock = socket.socket(family, socket.SOCK_STREAM)
+        try:
+            sock.settimeout(left)
+            sock.connect(address)
+            return sock
+        except OSError as err:
+            sock.close()
+            error = err
+    raise error
+
+
+def _addresses(host: str, port: int, timeout: float) -> list[tuple[int, tuple[Any, ...]]]:
+    with contextlib.suppress(ValueError):
+        ip = ipaddress.ip_address(host)
+        return [((socket.AF_INET6 if ip.version == 6 else socket.AF_INET), (host, port))]
+    found: list[Any] = []
+
+    def look_up() -> None:
+        try:
+            found.append(socket.getaddrinfo(host, port, type=socket.SOCK_STREAM))
+        except OSError as err:
+            found.append(err)
+
+    threading.Thread(target=look_up, name="plc-name-lookup", daemon=True).start()
+    deadline = time.monotonic() + timeout
+    while not found and time.monotonic() < deadline:
+        time.sleep(0.005)
+    if not found:
+        raise TimeoutError(f"no answer to the name lookup of {host!r} within {timeout} s")
+    if isinstance(found[0], OSError):
+        raise found[0]
+    return [(family, address) for family, _, _, _, address in found[0]]
 
 
 class _SerialWire:
@@ -255,20 +313,24 @@ class _SerialWire:
         wait = self._last_byte + self._silence - time.monotonic()
         if wait > 0:
             time.sleep(wait)
-        self._port.reset_input_buffer()  # what came after the last answer is no answer
         try:
-            self._port.write(data)
-            self._port.flush()
+            self._port.reset_input_buffer()  # what came after the last answer is no answer
+            self._port.write(data)  # no flush(): tcdrain has no timeout
         except serial.SerialTimeoutException:
             raise TimeoutError from None
+        except termios.error as err:  # pyserial lets these through; they are I/O errors
+            raise OSError(*err.args) from None
         self._last_byte = time.monotonic()
 
     def receive(self, deadline: float) -> bytes:
         left = deadline - time.monotonic()
         if left <= 0:
             raise TimeoutError
-        self._port.timeout = left
-        data = self._port.read(max(1, self._port.in_waiting))
+        try:
+            self._port.timeout = left
+            data = self._port.read(max(1, self._port.in_waiting))
+        except termios.error as err:
+            raise OSError(*err.args) from None
         if not data:
             raise TimeoutError
         self._last_byte = time.monotonic()

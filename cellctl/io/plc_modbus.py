@@ -15,7 +15,7 @@ import math
 import threading
 import time
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import structlog
@@ -37,7 +37,7 @@ from cellctl.contract import (
     Safety,
 )
 from cellctl.io.backoff import Backoff
-from cellctl.io.modbus_link import ModbusLink, ModbusLinkError, open_link
+from cellctl.io.modbus_link import REQUEST_SLACK, ModbusLink, ModbusLinkError, open_link
 from cellctl.transform import Oat
 
 log = structlog.get_logger()
@@ -145,9 +145,11 @@ class PlcClient:
 
     The poll runs in a thread of its own with blocking Modbus transactions
     (cellctl.io.modbus_link): 50 polls a second through the event loop cost more CPU than
-    the whole rest of the idle controller. The loop sees the driver through single
-    attributes the thread replaces (`safety`, `connected`, `polls`) and through `events`,
-    which reach the loop that called `start()` in the order the thread emitted them.
+    the whole rest of the idle controller. The loop sees the driver through attributes the
+    thread replaces whole and through `events`, which reach the loop that called `start()`
+    in the order they were emitted. A health watch on the loop does not trust the thread:
+    `connected` and `safety` go false the moment the last heartbeat change seen is older
+    than the watchdog, and a poll thread that stops making progress is a PlcLost.
     """
 
     def __init__(self, cfg: PlcConfig) -> None:
@@ -164,19 +166,24 @@ class PlcClient:
         self._ack = 0
         self._prev_cmd = 0  # command bits of the previous poll
         self._safety = SAFETY_NONE  # as last read, healthy or not
-        self._live_safety = SAFETY_NONE  # what `safety` shows: all false while not healthy
+        self._live_safety = SAFETY_NONE  # what `safety` shows while healthy
         self._reported_safety = SAFETY_NONE
         self._valve_code = 0
         self._hb_value: int | None = None
         self._hb_changed_at: float | None = None  # None: no change seen since connect
+        self._fresh_until = -math.inf  # last heartbeat change seen + watchdog
         self._healthy = False
         self._reported = False  # any PlcLost/PlcRestored sent yet
-        self._first_contact_by = math.inf  # PlcLost if nothing was reported by then
+        self._resync = False  # a loss was declared: see the heartbeat change anew
+        #: health changes (healthy, reported, live and reported safety, the lost/restored
+        #: events) come from the poll thread and from the loop's health watch
+        self._health_lock = threading.Lock()
         self._last_error = "no connection attempt yet"
         self._backoff = Backoff(cfg.reconnect_min, cfg.reconnect_max)
         self._link: ModbusLink | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._thread: threading.Thread | None = None
+        self._watch: asyncio.TimerHandle | None = None
         self._closing = threading.Event()
 
     @property
@@ -193,8 +200,8 @@ class PlcClient:
 
     @property
     def safety(self) -> Safety:
-        """Latest safety bits; all false while the PLC is lost."""
-        return self._live_safety
+        """Latest safety bits; all false while the PLC is lost or its reading is stale."""
+        return self._live_safety if self.connected else SAFETY_NONE
 
     @property
     def valve_code(self) -> int:
@@ -202,31 +209,41 @@ class PlcClient:
 
     @property
     def connected(self) -> bool:
-        """True between PlcRestored and PlcLost: link up and PLC heartbeat fresh."""
-        return self._healthy
+        """Link up and the PLC heartbeat seen changing within the watchdog, now."""
+        return self._healthy and time.monotonic() <= self._fresh_until
+
+    @property
+    def _max_poll_time(self) -> float:
+        """Twice the longest a live poll thread takes to see what happened at an instant
+        (its sleep, then a write and a read that each wait at most the request timeout)."""
+        return 2 * (self.cfg.poll_period + 2 * (self.cfg.request_timeout + REQUEST_SLACK))
 
     async def start(self) -> None:
         """Start polling; PlcLost follows if the PLC is not healthy within the watchdog."""
-        self._loop = asyncio.get_running_loop()
-        self._first_contact_by = time.monotonic() + self.cfg.watchdog
+        self._loop = loop = asyncio.get_running_loop()
+        self._watch = loop.call_later(self.cfg.watchdog, self._watch_health)
         self._thread = threading.Thread(target=self._thread_main, name="plc-poll", daemon=True)
         self._thread.start()
 
     async def close(self) -> None:
         """Stop polling and drop the link (no PlcLost for a deliberate close).
 
-        A request in flight ends within its timeout; the poll thread then closes the link.
+        Waits for the poll in flight (bounded by its request timeouts) and its sleep.
         """
         self._closing.set()
+        if self._watch is not None:
+            self._watch.cancel()
+            self._watch = None
         thread, self._thread = self._thread, None
         if thread is not None:
-            give_up = time.monotonic() + 2 * self.cfg.request_timeout + self.cfg.poll_period
+            give_up = time.monotonic() + 2 * self._max_poll_time
             while thread.is_alive() and time.monotonic() < give_up:
                 await asyncio.sleep(0.005)
             if thread.is_alive():
                 log.error("plc_poll_thread_hangs", where=self.where)
-        self._healthy = False
-        self._live_safety = SAFETY_NONE
+        with self._health_lock:
+            self._healthy = False
+            self._live_safety = SAFETY_NONE
 
     async def next_event(self) -> PlcEvent:
         return await self.events.get()
@@ -235,16 +252,36 @@ class PlcClient:
         """Show this to the PLC; written at the next poll if it differs from what is there."""
         self._status = status
 
+    # -- the health watch (event loop) ----------------------------------------------------
+
+    def _watch_health(self) -> None:
+        """What the poll thread cannot report itself: no healthy PLC after start, or a poll
+        thread stuck (a live one sees a stale heartbeat well within `_max_poll_time`)."""
+        assert self._loop is not None
+        now = time.monotonic()
+        self._lost(f"no healthy PLC within the watchdog after start: {self._last_error}",
+                   now, only_if=lambda: not self._reported)
+        self._lost(f"the PLC poll made no progress: {self._heartbeat_name} not read for "
+                   f"{now - self._fresh_until + self.cfg.watchdog:.2f} s", now,
+                   only_if=lambda: now > self._fresh_until + self._max_poll_time)
+        due = self._fresh_until + self._max_poll_time if self._healthy else -math.inf
+        self._watch = self._loop.call_later(
+            max(due - now, self.cfg.watchdog / 2) + 0.001, self._watch_health)
+
     # -- the poll thread ------------------------------------------------------------------
 
     def _thread_main(self) -> None:
-        """A poll thread that dies of a driver bug must read as a lost PLC, never as a PLC
-        whose last safety bits still hold."""
-        try:
-            self._run()
-        except BaseException as err:
-            log.exception("plc_poll_thread_died", where=self.where)
-            self._lost(f"the PLC poll thread ended: {err!r}", time.monotonic())
+        """The poll never ends but on close: a failure outside a poll (a bug, a log that
+        raises) is a lost PLC, then the loop starts again after the longest backoff."""
+        while not self._closing.is_set():
+            try:
+                self._run()
+            except Exception as err:
+                with contextlib.suppress(Exception):
+                    log.exception("plc_poll_failed", where=self.where)
+                self._drop_link()
+                self._lost(f"internal error in the PLC driver: {err!r}", time.monotonic())
+                self._closing.wait(self.cfg.reconnect_max)
 
     def _run(self) -> None:
         while not self._closing.is_set():
@@ -256,39 +293,20 @@ class PlcClient:
             except Exception as err:  # a driver bug must still read as a lost PLC, not a hang
                 log.exception("plc_driver_error", where=self.where)
                 self._link_down(f"internal error in the PLC driver: {err!r}")
-            self._drop_link()
+            finally:
+                self._drop_link()
             self._wait_backoff(self._backoff.next_delay())
-        self._drop_link()
 
     def _wait_backoff(self, seconds: float) -> None:
-        """Wait before reconnecting: a lost PLC is a handled fault, so this counts as turns."""
+        """Wait before reconnecting: a lost PLC is a handled fault, so this counts as turns.
+        The wait is on the closing event, so that close() does not wait it out."""
         end = time.monotonic() + seconds
         while not self._closing.is_set():
             left = end - time.monotonic()
             if left <= 0:
                 return
-            self._pause(min(left, BACKOFF_TICK), until_closed=True)
+            self._closing.wait(min(left, BACKOFF_TICK))
             self.polls += 1
-
-    def _pause(self, seconds: float, *, until_closed: bool = False) -> None:
-        """Sleep; report a PLC never seen healthy by its deadline.
-
-        Between polls a plain sleep: it is short (one poll period), and at 50 Hz
-        threading.Event.wait costs a third of a percent of a core more (bench/cycle.py on
-        the 2-core reference VM). A backoff tick waits on the closing event instead, so that
-        close() does not wait it out.
-        """
-        if not self._reported:
-            left = self._first_contact_by - time.monotonic()
-            if left <= 0:
-                reason = f"no healthy PLC within the watchdog after start: {self._last_error}"
-                self._lost(reason, time.monotonic())
-            else:
-                seconds = min(seconds, left)
-        if until_closed:
-            self._closing.wait(seconds)
-        else:
-            time.sleep(seconds)
 
     def _connect(self) -> None:
         self.polls += 1
@@ -303,9 +321,10 @@ class PlcClient:
         self._hb_changed_at = None
 
     def _drop_link(self) -> None:
-        if self._link is not None:
-            self._link.close()
-            self._link = None
+        link, self._link = self._link, None
+        if link is not None:
+            with contextlib.suppress(OSError):  # an unplugged USB adapter may refuse close()
+                link.close()
 
     def _poll_forever(self) -> None:
         due = time.monotonic()
@@ -315,7 +334,9 @@ class PlcClient:
             now = time.monotonic()
             if due < now:  # overran: keep the period, skip the missed slots
                 due = now
-            self._pause(due - now)
+            # a plain sleep, short (one poll period): at 50 Hz threading.Event.wait costs a
+            # third of a percent of a core more (bench/cycle.py, 2-core reference VM)
+            time.sleep(due - now)
 
     def _poll(self) -> None:
         t0 = time.monotonic()
@@ -328,17 +349,18 @@ class PlcClient:
         # Edges count only while healthy, against the previous poll. Healthy needs a heartbeat
         # change, so two polls after (re)connect at least: a bit high at connect, or one that
         # rose while the PLC was lost, has been seen and counts only after it was seen at 0.
-        if self._healthy:
-            self._live_safety = self._safety  # before the event: the loop may read it at once
-            if self._safety != self._reported_safety:
-                self._emit(SafetyChanged(self._safety, self._reported_safety, t))
-                self._reported_safety = self._safety
-            rising = bits & ~self._prev_cmd
-            for cmd in Command if rising else ():
-                if rising & cmd:
-                    self._ack |= int(cmd)
-                    log.info("plc_command", command=cmd.name, valve_code=valve_code)
-                    self._emit(CommandEdge(cmd, valve_code, self._safety, t))
+        with self._health_lock:
+            if self._healthy:
+                self._live_safety = self._safety  # before the event: the loop may read it
+                if self._safety != self._reported_safety:
+                    self._emit(SafetyChanged(self._safety, self._reported_safety, t))
+                    self._reported_safety = self._safety
+                rising = bits & ~self._prev_cmd
+                for cmd in Command if rising else ():
+                    if rising & cmd:
+                        self._ack |= int(cmd)
+                        log.info("plc_command", command=cmd.name, valve_code=valve_code)
+                        self._emit(CommandEdge(cmd, valve_code, self._safety, t))
         self._prev_cmd = bits
         self._ack &= bits  # the PLC dropped its bit: drop the ack (phase four)
         self._pc_heartbeat = (self._pc_heartbeat + 1) & 0xFFFF
@@ -347,17 +369,24 @@ class PlcClient:
         self.polls += 1
 
     def _watch_heartbeat(self, value: int, t: float) -> None:
+        if self._resync:  # a loss was declared meanwhile: the change must be seen anew
+            self._resync = False
+            self._hb_value = self._hb_changed_at = None
         if self._hb_value is not None and value != self._hb_value:
             self._hb_changed_at = t
+            self._fresh_until = t + self.cfg.watchdog
         self._hb_value = value
         fresh = self._hb_changed_at is not None and t - self._hb_changed_at <= self.cfg.watchdog
         if fresh and not self._healthy:
-            self._healthy = True
-            self._live_safety = self._safety
+            with self._health_lock:
+                if self._closing.is_set() or self._resync:
+                    return
+                self._live_safety = self._safety
+                self._healthy = True
+                self._reported = True
+                self._emit(PlcRestored(t))
             self._backoff.reset()
-            self._reported = True
             log.info("plc_restored", where=self.where)
-            self._emit(PlcRestored(t))
         elif not fresh and self._healthy:
             self._lost(f"{self._heartbeat_name} unchanged for more than {self.cfg.watchdog} s", t)
         elif not fresh:
@@ -389,7 +418,7 @@ class PlcClient:
             raise _LinkError(f"connection to {self.where} closed")
         return self._link
 
-    # -- health reporting -----------------------------------------------------------------
+    # -- health reporting (poll thread and health watch) ----------------------------------
 
     def _link_down(self, reason: str) -> None:
         self._last_error = reason
@@ -398,13 +427,23 @@ class PlcClient:
         else:
             log.debug("plc_link_down", reason=reason, where=self.where)
 
-    def _lost(self, reason: str, t: float) -> None:
-        self._healthy = False
-        self._live_safety = SAFETY_NONE
-        self._reported = True
-        self._reported_safety = SAFETY_NONE
+    def _lost(self, reason: str, t: float,
+              only_if: Callable[[], bool] | None = None) -> None:
+        """PlcLost once per loss, whoever sees it first (poll thread or health watch);
+        `only_if` is checked under the lock. Emitted under the lock, so that events keep
+        the order of the changes they report."""
+        with self._health_lock:
+            if self._reported and not self._healthy:
+                return  # reported lost already
+            if only_if is not None and not only_if():
+                return
+            self._healthy = False
+            self._live_safety = SAFETY_NONE
+            self._reported = True
+            self._reported_safety = SAFETY_NONE
+            self._resync = True
+            self._emit(PlcLost(reason, t))
         log.warning("plc_lost", reason=reason, where=self.where)
-        self._emit(PlcLost(reason, t))
 
     def _emit(self, event: PlcEvent) -> None:
         """Hand the event to the loop; nothing after a deliberate close."""

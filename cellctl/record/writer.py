@@ -224,8 +224,8 @@ class Recorder:
         self._wake = threading.Event()
         #: the writer's last round found the queue empty: it sleeps to its next tick and the
         #: next put wakes it (an idle cell costs no rounds; one that records, rounds of
-        #: _COALESCE_SECONDS). A put that races the writer falling asleep waits for the tick,
-        #: when the file is flushed anyway
+        #: _COALESCE_SECONDS). A put appends before it reads this, and the writer sets it
+        #: before it takes the queue, so an event is taken in this round or wakes the next
         self._dozing = False
         self._lock = threading.Lock()
         self._thread: threading.Thread | None = None
