@@ -7,6 +7,7 @@ recording's /log topic this way, and takes both out again when it closes.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import sys
 from collections.abc import Callable, MutableMapping
@@ -46,6 +47,24 @@ def add_processor(processor: EventProcessor) -> Callable[[], None]:
     return remove
 
 
+class _Unfailing:
+    """The stream under structlog: a line that cannot be written (stdout closed, journald
+    gone: EPIPE) is lost, and never raised into the control code that logged it."""
+
+    def __init__(self, stream: TextIO) -> None:
+        self._stream = stream
+
+    def write(self, text: str) -> int:
+        try:
+            return self._stream.write(text)
+        except (OSError, ValueError):  # ValueError: write to a closed file
+            return 0
+
+    def flush(self) -> None:
+        with contextlib.suppress(OSError, ValueError):
+            self._stream.flush()
+
+
 def configure_logging(
     level: str = "info", json: bool | None = None, stream: TextIO | None = None
 ) -> None:
@@ -70,6 +89,6 @@ def configure_logging(
     structlog.configure(
         processors=[*processors, renderer],
         wrapper_class=structlog.make_filtering_bound_logger(logging.getLevelName(level.upper())),
-        logger_factory=structlog.PrintLoggerFactory(out),
+        logger_factory=structlog.PrintLoggerFactory(_Unfailing(out)),  # type: ignore[arg-type]
         cache_logger_on_first_use=False,
     )

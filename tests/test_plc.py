@@ -520,18 +520,53 @@ async def test_a_stuck_poll_thread_reads_as_lost_at_once_and_is_reported(
         lost = await expect(client, PlcLost)  # ... and the loop reports it
         assert "the PLC poll made no progress" in lost.reason
         assert lost.t - stuck_since < client.cfg.watchdog + 2 * client._max_poll_time
+        sim.set_command_bits(Command.START)  # rises while the PLC is lost: must not count
         client._poll = real_poll  # type: ignore[method-assign]
     finally:
         released.set()
     await expect(client, PlcRestored)  # the thread goes on: the PLC is back
     changed = await expect(client, SafetyChanged)
     assert changed.safety == Safety(True, True, True) == client.safety
+    await polls(sim, 5)
+    assert client.events.empty() and sim.command_ack == 0, "START held since the loss"
+    sim.set_command_bits(0)
+    await polls(sim, 2)
+    await sim.command(Command.START)
+    assert (await expect(client, CommandEdge)).command is Command.START
+
+
+async def test_a_poll_held_up_past_the_watchdog_is_a_loss_even_if_the_plc_is_fine(
+        sim: PlcSim, client: PlcClient) -> None:
+    """Held up longer than the watchdog but not long enough for the health watch: the
+    thread itself reports it, and what happened meanwhile counts as during a loss."""
+    real_poll = client._poll
+    held = threading.Event()
+
+    def held_up() -> None:
+        held.set()
+        time.sleep(client.cfg.watchdog + 0.15)  # below watchdog + _max_poll_time
+        client._poll = real_poll  # type: ignore[method-assign]
+        real_poll()
+
+    client._poll = held_up  # type: ignore[method-assign]
+    await asyncio.to_thread(held.wait, 2.0)
+    sim.set_command_bits(Command.START)  # while nobody reads the PLC
+    lost = await expect(client, PlcLost)
+    assert "the poll was held up" in lost.reason
+    await expect(client, PlcRestored)
+    await expect(client, SafetyChanged)
+    await polls(sim, 5)
+    assert client.events.empty() and sim.command_ack == 0, "START rose while lost"
 
 
 async def test_a_name_lookup_that_hangs_is_bounded_and_named(
         monkeypatch: pytest.MonkeyPatch) -> None:
     """A dead DNS server cannot run here: getaddrinfo is made to hang."""
-    monkeypatch.setattr(socket, "getaddrinfo", lambda *a, **k: time.sleep(3.0))
+    def dead_dns(*args: Any, **kwargs: Any) -> None:
+        time.sleep(3.0)
+        raise socket.gaierror("test: no DNS server answers")
+
+    monkeypatch.setattr(socket, "getaddrinfo", dead_dns)
     cfg = PlcConfig(host="plc.cell.invalid", port=502, **FAST)
     started = time.monotonic()
     async with running(cfg) as client:
@@ -567,7 +602,8 @@ async def test_a_failure_outside_a_poll_before_first_contact_is_a_lost_plc() -> 
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]  # nothing listens here
-    client = PlcClient(PlcConfig(port=port, **(FAST | {"watchdog": 2.0})))
+    client = PlcClient(PlcConfig(port=port, **(FAST | {"watchdog": 2.0,
+                                                       "reconnect_max": 3.0})))
     calls = _break_once(client)
     await client.start()
     try:
@@ -576,8 +612,8 @@ async def test_a_failure_outside_a_poll_before_first_contact_is_a_lost_plc() -> 
             "internal error in the PLC driver: RuntimeError('a bug in the backoff')")
         assert calls == ["raised"]
         before = client.polls
-        await asyncio.sleep(0.6)  # reconnect_max (0.2 s) later the poll thread goes on
-        assert client.polls > before
+        await asyncio.sleep(0.6)  # waiting reconnect_max (3 s) to go on counts as turns
+        assert client.polls - before >= 2, "the systemd watchdog must stay fed"
     finally:
         await client.close()
 

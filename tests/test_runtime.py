@@ -468,6 +468,19 @@ async def test_calibration_result_is_recorded_before_its_flush(
 # --- log lines ---------------------------------------------------------------------------
 
 
+def test_a_log_line_that_cannot_be_written_is_lost_not_raised() -> None:
+    """stdout gone (journald restarted: EPIPE): the code that logs goes on."""
+    class Gone(io.StringIO):
+        def write(self, text: str) -> int:
+            raise BrokenPipeError(32, "Broken pipe")
+
+    configure_logging("info", json=True, stream=Gone())
+    try:
+        structlog.get_logger().error("plc_lost", reason="test")
+    finally:
+        structlog.reset_defaults()
+
+
 async def test_log_lines_land_in_the_recording_without_configure_logging(
         cell: SimCell) -> None:
     await cell.operator.calibrate()

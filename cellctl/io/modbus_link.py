@@ -252,47 +252,72 @@ def _set_timeout(sock: socket.socket, option: int, seconds: float) -> None:
 
 
 def _connect(host: str, port: int, timeout: float) -> socket.socket:
-    """A connected socket within `timeout` in all: the name lookup (getaddrinfo has no
-    timeout of its own, and a dead DNS server must not hold the poll) and the attempts at
-    each address it gives, in its order. An IP address needs no lookup."""
+    """A connected socket within `timeout` in all: the name lookup and the attempts at each
+    address it gives, in its order (as socket.create_connection, but bounded in all)."""
     deadline = time.monotonic() + timeout
     error: OSError = ConnectionError(f"no address for {host!r}")
     for family, address in _addresses(host, port, timeout):
         left = deadline - time.monotonic()
         if left <= 0:
             raise TimeoutError(f"no connection to {host!r} within {timeout} s")
-        sock = socket.socket(family, socket.SOCK_STREAM)
+        sock = None
         try:
+            sock = socket.socket(family, socket.SOCK_STREAM)
             sock.settimeout(left)
             sock.connect(address)
             return sock
-        except OSError as err:
-            sock.close()
+        except OSError as err:  # refused, unreachable, or a family this host lacks
+            if sock is not None:
+                sock.close()
             error = err
     raise error
 
 
-def _addresses(host: str, port: int, timeout: float) -> list[tuple[int, tuple[Any, ...]]]:
-    with contextlib.suppress(ValueError):
-        ip = ipaddress.ip_address(host)
-        return [((socket.AF_INET6 if ip.version == 6 else socket.AF_INET), (host, port))]
-    found: list[Any] = []
+Addresses = list[tuple[int, tuple[Any, ...]]]
 
-    def look_up() -> None:
+
+class _Lookup:
+    """A name lookup in a thread of its own: getaddrinfo has no timeout, and a dead DNS
+    server must not hold the poll. One per host at a time; a late answer is kept for the
+    next connect."""
+
+    def __init__(self, host: str, port: int) -> None:
+        self.answer: Addresses | OSError | None = None
+        self.thread = threading.Thread(target=self._run, args=(host, port), daemon=True,
+                                       name="plc-name-lookup")
+        self.thread.start()
+
+    def _run(self, host: str, port: int) -> None:
         try:
-            found.append(socket.getaddrinfo(host, port, type=socket.SOCK_STREAM))
+            found = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
+            self.answer = [(family, address) for family, _, _, _, address in found]
         except OSError as err:
-            found.append(err)
+            self.answer = err
 
-    threading.Thread(target=look_up, name="plc-name-lookup", daemon=True).start()
-    deadline = time.monotonic() + timeout
-    while not found and time.monotonic() < deadline:
-        time.sleep(0.005)
-    if not found:
+
+_lookups: dict[tuple[str, int], _Lookup] = {}
+_lookups_lock = threading.Lock()
+
+
+def _addresses(host: str, port: int, timeout: float) -> Addresses:
+    with contextlib.suppress(ValueError):
+        ipaddress.ip_address(host)  # a literal (a scope id too): numeric, never DNS
+        found = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM,
+                                   flags=socket.AI_NUMERICHOST)
+        return [(family, address) for family, _, _, _, address in found]
+    with _lookups_lock:
+        lookup = _lookups.get((host, port))
+        if lookup is None:
+            lookup = _lookups[(host, port)] = _Lookup(host, port)
+    lookup.thread.join(timeout)
+    answer = lookup.answer
+    if answer is None:
         raise TimeoutError(f"no answer to the name lookup of {host!r} within {timeout} s")
-    if isinstance(found[0], OSError):
-        raise found[0]
-    return [(family, address) for family, _, _, _, address in found[0]]
+    with _lookups_lock:
+        _lookups.pop((host, port), None)  # taken: the next connect looks up afresh
+    if isinstance(answer, OSError):
+        raise answer
+    return answer
 
 
 class _SerialWire:

@@ -259,14 +259,19 @@ class PlcClient:
         thread stuck (a live one sees a stale heartbeat well within `_max_poll_time`)."""
         assert self._loop is not None
         now = time.monotonic()
-        self._lost(f"no healthy PLC within the watchdog after start: {self._last_error}",
-                   now, only_if=lambda: not self._reported)
-        self._lost(f"the PLC poll made no progress: {self._heartbeat_name} not read for "
-                   f"{now - self._fresh_until + self.cfg.watchdog:.2f} s", now,
-                   only_if=lambda: now > self._fresh_until + self._max_poll_time)
-        due = self._fresh_until + self._max_poll_time if self._healthy else -math.inf
-        self._watch = self._loop.call_later(
-            max(due - now, self.cfg.watchdog / 2) + 0.001, self._watch_health)
+        try:
+            self._lost(f"no healthy PLC within the watchdog after start: {self._last_error}",
+                       now, only_if=lambda: not self._reported)
+            self._lost(f"the PLC poll made no progress: {self._heartbeat_name} not read for "
+                       f"{now - self._fresh_until + self.cfg.watchdog:.2f} s", now,
+                       only_if=lambda: now > self._fresh_until + self._max_poll_time)
+        finally:
+            if self._healthy:  # look again when a live thread would have reported it
+                delay = max(self._fresh_until + self._max_poll_time - now, 0.01)
+            else:  # nothing to watch until the thread reports the PLC back
+                delay = self.cfg.watchdog / 2
+            if not self._closing.is_set():
+                self._watch = self._loop.call_later(delay, self._watch_health)
 
     # -- the poll thread ------------------------------------------------------------------
 
@@ -280,8 +285,10 @@ class PlcClient:
                 with contextlib.suppress(Exception):
                     log.exception("plc_poll_failed", where=self.where)
                 self._drop_link()
-                self._lost(f"internal error in the PLC driver: {err!r}", time.monotonic())
-                self._closing.wait(self.cfg.reconnect_max)
+                with contextlib.suppress(Exception):  # its log line may fail too
+                    self._lost(f"internal error in the PLC driver: {err!r}", time.monotonic())
+                with contextlib.suppress(Exception):
+                    self._wait_backoff(self.cfg.reconnect_max)  # counts turns: no watchdog kill
 
     def _run(self) -> None:
         while not self._closing.is_set():
@@ -344,23 +351,26 @@ class PlcClient:
         t = time.monotonic()
         self._valve_code = valve_code
         self._safety = Safety.from_register(safety_word)
-        self._watch_heartbeat(heartbeat, t)
+        self._watch_heartbeat(heartbeat, t0)
         bits = command & ALL_COMMANDS
         # Edges count only while healthy, against the previous poll. Healthy needs a heartbeat
         # change, so two polls after (re)connect at least: a bit high at connect, or one that
         # rose while the PLC was lost, has been seen and counts only after it was seen at 0.
+        taken = 0
         with self._health_lock:
             if self._healthy:
                 self._live_safety = self._safety  # before the event: the loop may read it
                 if self._safety != self._reported_safety:
                     self._emit(SafetyChanged(self._safety, self._reported_safety, t))
                     self._reported_safety = self._safety
-                rising = bits & ~self._prev_cmd
-                for cmd in Command if rising else ():
-                    if rising & cmd:
-                        self._ack |= int(cmd)
-                        log.info("plc_command", command=cmd.name, valve_code=valve_code)
+                taken = bits & ~self._prev_cmd
+                for cmd in Command if taken else ():
+                    if taken & cmd:
                         self._emit(CommandEdge(cmd, valve_code, self._safety, t))
+        for cmd in Command if taken else ():  # logged outside the lock: a log may block
+            if taken & cmd:
+                self._ack |= int(cmd)
+                log.info("plc_command", command=cmd.name, valve_code=valve_code)
         self._prev_cmd = bits
         self._ack &= bits  # the PLC dropped its bit: drop the ack (phase four)
         self._pc_heartbeat = (self._pc_heartbeat + 1) & 0xFFFF
@@ -369,7 +379,12 @@ class PlcClient:
         self.polls += 1
 
     def _watch_heartbeat(self, value: int, t: float) -> None:
-        if self._resync:  # a loss was declared meanwhile: the change must be seen anew
+        """`t`: when the request went out (the PLC sampled its registers after that)."""
+        if self._healthy and t > self._fresh_until:  # this thread was held up past it
+            self._lost(f"{self._heartbeat_name} not read for "
+                       f"{t - self._fresh_until + self.cfg.watchdog:.2f} s: the poll was "
+                       "held up", t)
+        if self._resync:  # a loss was declared: the change must be seen anew
             self._resync = False
             self._hb_value = self._hb_changed_at = None
         if self._hb_value is not None and value != self._hb_value:
