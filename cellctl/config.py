@@ -295,6 +295,31 @@ class Recipe(_Model):
     yaw_deg: Annotated[float, Field(ge=-180, le=180)] = 0.0
 
 
+class RecordingConfig(_Model):
+    """The cycle recordings (MCAP) in `cell.log_dir`: when a file is closed and the next
+    begun, and which old files are deleted (never the one being written)."""
+
+    split_mb: Annotated[int, Field(ge=1)] = 512
+    split_hours: Annotated[float, Field(gt=0)] = 8.0
+    keep_files: Annotated[int, Field(ge=1)] = 500
+    keep_gb: Annotated[float, Field(gt=0)] = 64.0
+
+    @property
+    def split_bytes(self) -> int:
+        return self.split_mb * 2**20  # MB and GB here are 2^20 and 2^30 bytes
+
+    @property
+    def keep_bytes(self) -> int:
+        return int(self.keep_gb * 2**30)
+
+    @model_validator(mode="after")
+    def _room_for_a_file(self) -> RecordingConfig:
+        if self.keep_bytes < self.split_bytes:
+            raise ValueError(f"keep_gb ({self.keep_gb}) must hold at least one file of "
+                             f"split_mb ({self.split_mb} MB)")
+        return self
+
+
 class CellInfo(_Model):
     name: str = "cell"
     #: relative paths are relative to the config file's directory
@@ -329,6 +354,7 @@ class CellConfig(_Model):
     calibration: CalibrationConfig = CalibrationConfig()
     tool: ToolConfig = ToolConfig()
     limits: Limits = Limits()
+    recording: RecordingConfig = RecordingConfig()
     recipes: dict[int, Recipe] = Field(default_factory=dict)
     _source: ConfigSource | None = PrivateAttr(None)
 

@@ -214,7 +214,11 @@ class CellRuntime:
         metadata = RunMetadata.for_run(
             self.cfg.config_text, recipes_json=self.cfg.recipes_json(),
             calibration=None if self.calibration is None else self.calibration.to_dict())
-        self.recorder = Recorder(self.log_dir, metadata)
+        rec = self.cfg.recording
+        self.recorder = Recorder(
+            self.log_dir, metadata, split_bytes=rec.split_bytes,
+            split_seconds=rec.split_hours * 3600.0, retention_files=rec.keep_files,
+            retention_bytes=rec.keep_bytes)
         self.recorder.start()
         # from now on every log line carries the cycle id (also from drivers' own tasks)
         # and lands in the recording's /log too

@@ -93,7 +93,8 @@ def test_unknown_key_is_an_error_with_a_hint(tmp_path: Path) -> None:
 def test_recipes_csv_inside_a_section_is_explained(tmp_path: Path) -> None:
     text = _without_recipes(_example_text()) + 'recipes_csv = "recipes.csv"\n'
     msg = _problems(_write(tmp_path, text))
-    assert "limits.recipes_csv: unknown key" in msg and "put it before the first [section]" in msg
+    assert "recording.recipes_csv: unknown key" in msg
+    assert "put it before the first [section]" in msg
 
 
 def test_unknown_recipe_key_names_the_entry(tmp_path: Path) -> None:
@@ -156,6 +157,17 @@ def test_rtu_refuses_the_broadcast_unit_id(tmp_path: Path) -> None:
     assert "plc: unit_id 0 is the RTU broadcast address" in _problems(
         _write(tmp_path, text.replace("unit_id = 1", "unit_id = 0", 1)))
     assert PlcConfig(transport="tcp", unit_id=0).unit_id == 0  # a TCP gateway may want it
+
+
+def test_recording_keys_and_their_check(tmp_path: Path) -> None:
+    rec = load_config(example_config_path(), log_warnings=False).recording
+    assert (rec.split_mb, rec.split_hours, rec.keep_files, rec.keep_gb) == (512, 8.0, 500, 64.0)
+    assert (rec.split_bytes, rec.keep_bytes) == (512 * 2**20, 64 * 2**30)
+    text = _example_text().replace("keep_gb = 64.0", "keep_gb = 0.25", 1)
+    assert "recording: keep_gb (0.25) must hold at least one file of split_mb (512 MB)" in (
+        _problems(_write(tmp_path, text)))
+    text = _example_text().replace("keep_files = 500", "keep_files = 0", 1)
+    assert "recording.keep_files" in _problems(_write(tmp_path, text))
 
 
 def test_paper_method_needs_the_papers_labels(tmp_path: Path) -> None:

@@ -31,7 +31,7 @@ from cellctl.record.recover import recover
 from cellctl.record.replay import replay
 from cellctl.record.synthetic import SyntheticCell, example_config
 from cellctl.record.verify import Verdict
-from cellctl.record.writer import encode, recording_files
+from cellctl.record.writer import encode, file_name, recording_files
 from cellctl.transform import Transform
 
 
@@ -276,6 +276,24 @@ def test_files_split_by_age(tmp_path: Path, config: CellConfig) -> None:
     assert len(files) == recorder.stats.files
     assert [p.name for p in files] == sorted(p.name for p in files)
     assert replay(files).counts["verified"] == 3
+
+
+def test_retention_by_size_deletes_the_oldest_closed_files(tmp_path: Path,
+                                                           config: CellConfig) -> None:
+    """Five closed files of 100 kB and the new one counted at its split size (100 kB):
+    600 kB against 400 kB allowed, so the two oldest go and the newest three stay."""
+    old = [tmp_path / file_name(datetime(2026, 1, day, tzinfo=UTC)) for day in range(1, 6)]
+    for path in old:
+        path.write_bytes(b"\0" * 100_000)
+    with Recorder(tmp_path, metadata(config), split_bytes=100_000,
+                  retention_bytes=400_000) as recorder:
+        SyntheticCell(recorder, config).calibrate()
+    files = recording_files(tmp_path)
+    assert files[:-1] == old[2:] and files[-1] == recorder.path
+    with Recorder(tmp_path, metadata(config), retention_files=2) as recorder:  # by count
+        SyntheticCell(recorder, config).calibrate()
+    assert recording_files(tmp_path)[-2:] == [files[-1], recorder.path]
+    assert len(recording_files(tmp_path)) == 2
 
 
 def test_a_full_queue_drops_and_counts_without_blocking(tmp_path: Path,

@@ -26,6 +26,7 @@ from cellctl.io.robot import RobotClient
 from cellctl.logs import configure_logging
 from cellctl.record import schemas
 from cellctl.record.reader import RecordingReader
+from cellctl.record.writer import recording_files
 from cellctl.runtime import CellRuntime
 from cellctl.states import State
 from cellctl.systemd import Notifier, WatchdogFeeder
@@ -466,6 +467,19 @@ async def test_calibration_result_is_recorded_before_its_flush(
 
 
 # --- log lines ---------------------------------------------------------------------------
+
+
+async def test_the_recording_keys_split_and_prune_the_files(tmp_path: Path,
+                                                            base: CellConfig) -> None:
+    rec = base.recording.model_copy(update={"split_hours": 0.3 / 3600, "keep_files": 2})
+    cfg = base.model_copy(update={"recording": rec})
+    logs = tmp_path / "logs"
+    async with sim_cell(cfg, state_dir=tmp_path / "state", log_dir=logs, speed_scale=1.0,
+                        rate_hz=200.0, say=lambda _: None) as cell:
+        await cell.operator.calibrate()
+        await asyncio.sleep(2.5)  # a file 0.3 s old is split at the next flush tick (1 s)
+        assert cell.runtime.recorder.stats.files >= 3
+    assert len(recording_files(logs)) == 2
 
 
 def test_a_log_line_that_cannot_be_written_is_lost_not_raised() -> None:

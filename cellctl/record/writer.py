@@ -7,7 +7,7 @@ writer thread takes the queue in batches (woken at once by a cycle end, else
 every `_COALESCE_SECONDS`), encodes JSON (orjson), adds the derived Foxglove
 messages, finishes a zstd chunk at every cycle end and at least every
 `flush_seconds` (fsync at cycle ends), splits files by size and age and deletes
-the oldest beyond the retention limit.
+the oldest beyond the retention limits (a number of files, and bytes in all).
 """
 
 from __future__ import annotations
@@ -199,6 +199,7 @@ class Recorder:
         split_bytes: int = 512 * MiB,
         split_seconds: float = 8 * 3600.0,
         retention_files: int = 500,
+        retention_bytes: int | None = None,
         queue_size: int = 10_000,
         flush_seconds: float = 1.0,
         chunk_bytes: int = 1 * MiB,
@@ -212,6 +213,7 @@ class Recorder:
         self._split_bytes = split_bytes
         self._split_seconds = split_seconds
         self._retention = retention_files
+        self._retention_bytes = retention_bytes
         self._flush_seconds = flush_seconds
         self._chunk_bytes = chunk_bytes
         #: /markers is a view for people: at most this rate per window (<= 0: every frame)
@@ -564,13 +566,31 @@ class Recorder:
         self._retry_open = time.monotonic() + _RETRY_OPEN_SECONDS
 
     def _prune(self) -> None:
+        """Delete the oldest closed files beyond `retention_files` (the open one counts),
+        then while they and the open file, counted at its split size, would take more
+        than `retention_bytes`."""
         files = [p for p in recording_files(self._log_dir) if p != self.path]
-        for old in files[: max(0, len(files) + 1 - self._retention)]:
+        excess = max(0, len(files) + 1 - self._retention)
+        doomed, kept = files[:excess], files[excess:]
+        if self._retention_bytes is not None:
+            sizes = [_size(p) for p in kept]
+            total = sum(sizes) + self._split_bytes
+            while kept and total > self._retention_bytes:
+                doomed.append(kept.pop(0))
+                total -= sizes.pop(0)
+        for old in doomed:
             try:
                 old.unlink()
                 log.info("recording deleted (retention)", path=str(old))
             except OSError as err:
                 log.warning("cannot delete an old recording", path=str(old), error=str(err))
+
+
+def _size(path: Path) -> int:
+    try:
+        return path.stat().st_size
+    except OSError:  # gone meanwhile
+        return 0
 
 
 def _with_calibration(metadata: RunMetadata, calibration: dict[str, Any] | None) -> RunMetadata:
