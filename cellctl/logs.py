@@ -83,8 +83,8 @@ def configure_logging(
     renderer: Processor = (
         structlog.processors.JSONRenderer() if json else structlog.dev.ConsoleRenderer()
     )
-    # pymodbus logs every reconnect attempt and frame dump through stdlib logging; the
-    # PLC driver reports link loss and recovery itself, as structured events.
+    # pymodbus (the simulator's server; the driver uses its CRC) logs through stdlib
+    # logging; the PLC driver reports link loss and recovery itself, as structured events.
     logging.getLogger("pymodbus").setLevel(logging.CRITICAL)
     structlog.configure(
         processors=[*processors, renderer],

@@ -4,7 +4,8 @@ Callers never wait: every method builds a small dict and appends it to a bounded
 queue; when the queue is full the event is dropped, counted in `stats.dropped`
 and logged, because a late robot stop costs more than a hole in the record. The
 writer thread takes the queue in batches (woken at once by a cycle end, else
-every `_COALESCE_SECONDS`), encodes JSON (orjson), adds the derived Foxglove
+every `_COALESCE_SECONDS` while events arrive; with the queue empty it sleeps to its
+flush tick and the next event wakes it), encodes JSON (orjson), adds the derived Foxglove
 messages, finishes a zstd chunk at every cycle end and at least every
 `flush_seconds` (fsync at cycle ends), splits files by size and age and deletes
 the oldest beyond the retention limits (a number of files, and bytes in all).
