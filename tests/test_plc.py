@@ -191,7 +191,7 @@ async def test_stale_plc_heartbeat_is_lost_then_restored_with_bits_rearmed(
     sim.pause_heartbeat()
     paused = time.monotonic()
     lost = await expect(client, PlcLost)
-    assert "heartbeat" in lost.reason
+    assert "PLC heartbeat (register 3) unchanged for more than" in lost.reason
     # the last beat came up to one heartbeat period before the pause; 0.5 s of slack above
     assert watchdog - sim.heartbeat_period - 0.02 <= lost.t - paused <= watchdog + 0.5
     assert client.safety == SAFETY_NONE

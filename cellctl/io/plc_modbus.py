@@ -380,7 +380,9 @@ class PlcClient:
 
     def _watch_heartbeat(self, value: int, t: float) -> None:
         """`t`: when the request went out (the PLC sampled its registers after that)."""
-        if self._healthy and t > self._fresh_until:  # this thread was held up past it
+        if self._healthy and t > self._fresh_until and value != self._hb_value:
+            # the heartbeat moved while this thread was held up past its freshness (a
+            # heartbeat that did not move is the stale-heartbeat loss below)
             self._lost(f"{self._heartbeat_name} not read for "
                        f"{t - self._fresh_until + self.cfg.watchdog:.2f} s: the poll was "
                        "held up", t)
