@@ -95,6 +95,18 @@ async def polls(sim: PlcSim, n: int, timeout: float = 3.0) -> None:
             await asyncio.sleep(0.005)
 
 
+async def held_bit_counts_only_after_low(sim: PlcSim, client: PlcClient,
+                                         command: Command) -> None:
+    """A bit high since before the PLC was (back) healthy: no edge and no ack until it has
+    been seen at 0 and rises again (the contract's handshake)."""
+    await polls(sim, 5)
+    assert client.events.empty() and sim.command_ack == 0, f"held {command.name} counted"
+    sim.set_command_bits(0)
+    await polls(sim, 2)
+    await sim.command(command)
+    assert (await expect(client, CommandEdge)).command is command
+
+
 async def test_each_edge_gives_one_event_and_the_handshake_completes(
     sim: PlcSim, client: PlcClient
 ) -> None:
@@ -131,13 +143,7 @@ async def test_a_bit_high_at_connect_counts_only_after_seen_low(sim: PlcSim) -> 
     async with running(tcp_config(sim)) as client:
         await expect(client, PlcRestored)
         await expect(client, SafetyChanged)
-        await polls(sim, 5)
-        assert client.events.empty()
-        assert sim.command_ack == 0
-        sim.set_command_bits(0)
-        await polls(sim, 2)
-        await sim.command(Command.START)
-        assert (await expect(client, CommandEdge)).command is Command.START
+        await held_bit_counts_only_after_low(sim, client, Command.START)
 
 
 async def test_status_block_round_trip_with_saturation_and_negatives(
@@ -202,12 +208,7 @@ async def test_stale_plc_heartbeat_is_lost_then_restored_with_bits_rearmed(
     await expect(client, PlcRestored)
     changed = await expect(client, SafetyChanged)
     assert (changed.previous, changed.safety) == (SAFETY_NONE, Safety(True, True, True))
-    await polls(sim, 5)
-    assert client.events.empty()
-    sim.set_command_bits(0)
-    await polls(sim, 2)
-    await sim.command(Command.START)
-    assert (await expect(client, CommandEdge)).command is Command.START
+    await held_bit_counts_only_after_low(sim, client, Command.START)
 
 
 async def test_server_restart_on_same_port_is_lost_then_restored(
@@ -223,13 +224,7 @@ async def test_server_restart_on_same_port_is_lost_then_restored(
     assert sim.port == port
     await expect(client, PlcRestored)
     await expect(client, SafetyChanged)
-    await polls(sim, 5)
-    assert client.events.empty()
-    assert sim.command_ack == 0
-    sim.set_command_bits(0)
-    await polls(sim, 2)
-    await sim.command(Command.WELD_DONE)
-    assert (await expect(client, CommandEdge)).command is Command.WELD_DONE
+    await held_bit_counts_only_after_low(sim, client, Command.WELD_DONE)
 
 
 @contextlib.asynccontextmanager
@@ -527,12 +522,7 @@ async def test_a_stuck_poll_thread_reads_as_lost_at_once_and_is_reported(
     await expect(client, PlcRestored)  # the thread goes on: the PLC is back
     changed = await expect(client, SafetyChanged)
     assert changed.safety == Safety(True, True, True) == client.safety
-    await polls(sim, 5)
-    assert client.events.empty() and sim.command_ack == 0, "START held since the loss"
-    sim.set_command_bits(0)
-    await polls(sim, 2)
-    await sim.command(Command.START)
-    assert (await expect(client, CommandEdge)).command is Command.START
+    await held_bit_counts_only_after_low(sim, client, Command.START)
 
 
 async def test_a_poll_held_up_past_the_watchdog_is_a_loss_even_if_the_plc_is_fine(
@@ -555,8 +545,7 @@ async def test_a_poll_held_up_past_the_watchdog_is_a_loss_even_if_the_plc_is_fin
     assert "the poll was held up" in lost.reason
     await expect(client, PlcRestored)
     await expect(client, SafetyChanged)
-    await polls(sim, 5)
-    assert client.events.empty() and sim.command_ack == 0, "START rose while lost"
+    await held_bit_counts_only_after_low(sim, client, Command.START)
 
 
 async def test_a_name_lookup_that_hangs_is_bounded_and_named(
