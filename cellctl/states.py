@@ -1,7 +1,8 @@
 """Pure state rules of the cell (issue 4): what each PLC command and each event does in each state.
 
 No I/O and no clock. `CellMachine.handle(input)` applies one input and returns the
-`Effect`s the runtime must carry out, in order (on a fault `Stop` comes first). Every
+`Effect`s the runtime must carry out, in the order given: `Stop` and `Cancel` lead
+(`split_urgent` checks it at every input), the rest follows as the rules emit it. Every
 (trigger, state) pair has an explicit row in `ROWS`, so `ignore_invalid_triggers` is
 False: a missing row is a bug that raises `MachineError`, never a silently dropped command.
 `python -m cellctl.states --mermaid` / `--table` print the diagram and the state table
@@ -15,11 +16,11 @@ from __future__ import annotations
 
 import argparse
 import sys
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from enum import Enum
 from functools import partial
-from typing import Any, ClassVar
+from typing import Any, ClassVar, TypeAlias
 
 from transitions import EventData, Machine
 
@@ -177,12 +178,17 @@ class HomeMove:
 
 @dataclass(frozen=True)
 class CycleStarted:
+    """A new cycle (its number, if it completes) opens its record before its first effect."""
+
     number: int
     valve_code: int
 
 
 @dataclass(frozen=True)
 class CycleEnded:
+    """The cycle ends with this input: the runtime closes its record once the input's other
+    effects (its last transition, its fault) are recorded under the cycle's id."""
+
     ok: bool
     fault: FaultCode = FaultCode.NONE
     reason: str = ""
@@ -220,134 +226,26 @@ Effect = (
 )
 
 
-# --- the state table ---------------------------------------------------------------------
+# --- effect order --------------------------------------------------------------------------
+
+
+def split_urgent(effects: Sequence[Effect]) -> tuple[list[Effect], list[Effect]]:
+    """`(stop and cancel, the rest)`: the machine emits `Stop` and `Cancel` first, so the
+    runtime carries them out in the order given, before anything else (a robot hears STOP
+    before the status block or the record is written). Raises AssertionError (a bug in the
+    rules) when one comes after another kind of effect."""
+    lead = 0
+    while lead < len(effects) and isinstance(effects[lead], Stop | Cancel):
+        lead += 1
+    late = [e for e in effects[lead:] if isinstance(e, Stop | Cancel)]
+    if late:
+        raise AssertionError(f"effect order: {late[0]!r} after {effects[lead]!r}")
+    return list(effects[:lead]), list(effects[lead:])
+
 
 S = State
 ALL = tuple(State)
 IDLE_ISH = (S.Idle, S.Calibrated)
-
-
-@dataclass(frozen=True)
-class Row:
-    """One line of the state table; rows of a trigger are tried in order, first match wins.
-
-    `guard` names a `CellMachine` predicate (a leading "!" negates it); `action` names a
-    method run before the state changes; `fault` is the code of a fixed refusal.
-    `dest` None means stay in the state (no exit/enter).
-    """
-
-    trigger: str
-    sources: tuple[State, ...]
-    dest: State | None
-    note: str
-    guard: str | None = None
-    action: str | None = None
-    fault: FaultCode | None = None
-
-
-#: guard names as the docs word them: (diagram label, table text)
-GUARDS = {
-    "_calibrating": ("calibrating", "calibration running"),
-    "_safety_ok": ("safety ok", "ESTOP_OK, GUARD_OK and ROBOT_READY are 1"),
-    "!_safety_ok": ("safety lost", "a safety bit is 0"),
-    "_start_refused": ("refused", "a safety bit is 0, the robot is not confirmed at home,"
-                       " or the recipe is unknown"),
-    "_calibrate_refused": ("refused", "a safety bit is 0 or the robot is not confirmed at home"),
-    "_calibration_unsafe": ("calibrating, safety lost",
-                            "calibration running and a safety bit is 0"),
-    "_weld_unsafe": ("ESTOP or ROBOT_READY lost", "ESTOP_OK or ROBOT_READY is 0"),
-    "_not_at_home": ("not at home", "robot away from home while ROBOT_READY is 1"),
-    "_has_calibration": ("calibrated", "a valid calibration is loaded"),
-}
-
-STALE = "ignored: stale answer of an activity that was cancelled"
-ROWS: tuple[Row, ...] = (
-    # START
-    Row("start", IDLE_ISH, None, "ignored while calibrating (BUSY)", guard="_calibrating"),
-    Row("start", (S.Idle,), S.Fault, "refused: NOT_CALIBRATED", fault=FaultCode.NOT_CALIBRATED),
-    Row("start", (S.Calibrated,), S.Fault,
-        "refused: ESTOP / GUARD_OPEN / ROBOT_NOT_READY (safety or robot not confirmed at home),"
-        " else UNKNOWN_RECIPE", guard="_start_refused", action="_refuse_start"),
-    Row("start", (S.Calibrated,), S.Measuring, "new cycle: collect the casting's window",
-        action="_begin_cycle"),
-    Row("start", (S.Measuring, S.Moving, S.AwaitingWeld, S.Reset), None,
-        "ignored: a cycle is running"),
-    Row("start", (S.Fault,), None, "ignored: RESET first"),
-    # WELD_DONE
-    Row("weld_done", (S.AwaitingWeld,), S.Reset, "robot goes HOME", guard="_safety_ok",
-        action="_finish_weld"),
-    Row("weld_done", (S.AwaitingWeld,), None,
-        "ignored while GUARD_OK is 0 (send it again once the guard is closed)"),
-    Row("weld_done", tuple(s for s in ALL if s != S.AwaitingWeld), None,
-        "ignored: not awaiting a weld"),
-    # RESET
-    Row("reset", (S.Fault,), S.Reset, "fault cleared, robot goes HOME", guard="_safety_ok",
-        action="_clear_fault"),
-    Row("reset", (S.Fault,), None, "ignored: stay in Fault until all safety bits are 1"),
-    Row("reset", tuple(s for s in ALL if s != S.Fault), None, "ignored: no fault to reset"),
-    # CALIBRATE
-    Row("calibrate", IDLE_ISH, None, "ignored: calibration already running", guard="_calibrating"),
-    Row("calibrate", IDLE_ISH, S.Fault, "refused: ESTOP / GUARD_OPEN / ROBOT_NOT_READY",
-        guard="_calibrate_refused", action="_refuse_calibrate"),
-    Row("calibrate", IDLE_ISH, None, "calibration starts (BUSY): collect the T-rod window",
-        action="_begin_calibration"),
-    Row("calibrate", (S.Measuring, S.Moving, S.AwaitingWeld, S.Reset, S.Fault), None,
-        "ignored: only from Idle or Calibrated"),
-    # safety bits changed
-    Row("safety_changed", IDLE_ISH, S.Fault,
-        "calibration aborted: ESTOP / GUARD_OPEN / ROBOT_NOT_READY",
-        guard="_calibration_unsafe", action="_safety_fault"),
-    Row("safety_changed", IDLE_ISH, None,
-        "no fault: READY follows; ROBOT_READY 0 forgets the home position, 1 asks WHERE again",
-        action="_idle_safety"),
-    Row("safety_changed", (S.Measuring, S.Moving, S.Reset), S.Fault,
-        "ESTOP / GUARD_OPEN / ROBOT_NOT_READY (ESTOP wins)", guard="!_safety_ok",
-        action="_safety_fault"),
-    Row("safety_changed", (S.AwaitingWeld,), S.Fault, "ESTOP / ROBOT_NOT_READY",
-        guard="_weld_unsafe", action="_safety_fault"),
-    Row("safety_changed", (S.Measuring, S.Moving, S.Reset, S.AwaitingWeld), None,
-        "no fault (in AwaitingWeld the guard may open for welding; the robot holds still)"),
-    Row("safety_changed", (S.Fault,), None,
-        "noted (RESET needs all bits 1); a bit that falls sends STOP again",
-        action="_stop_on_drop"),
-    # any contract fault
-    Row("fault", tuple(s for s in ALL if s != S.Fault), S.Fault,
-        "STOP, the fault's code, the record", action="_take_fault"),
-    Row("fault", (S.Fault,), None, "STOP again and recorded; the first fault code stays",
-        action="_fault_again"),
-    # answers of activities
-    Row("calibration_done", IDLE_ISH, S.Calibrated, "calibration saved and in use",
-        guard="_calibrating", action="_accept_calibration"),
-    Row("calibration_done", ALL, None, STALE),
-    Row("measured", (S.Measuring,), S.Moving, "MOVE sent", guard="_safety_ok",
-        action="_take_motion"),
-    Row("measured", (S.Measuring,), S.Fault, "ESTOP / GUARD_OPEN / ROBOT_NOT_READY",
-        action="_safety_fault"),
-    Row("measured", tuple(s for s in ALL if s != S.Measuring), None, STALE),
-    Row("motion_done", (S.Moving,), S.AwaitingWeld, "IN_POSITION: the operator may weld"),
-    Row("motion_done", tuple(s for s in ALL if s != S.Moving), None, STALE),
-    Row("home_done", (S.Reset,), S.Calibrated, "at home; a finished cycle counts",
-        guard="_has_calibration", action="_home_reached"),
-    Row("home_done", (S.Reset,), S.Idle, "at home, no calibration", action="_home_reached"),
-    Row("home_done", tuple(s for s in ALL if s != S.Reset), None, STALE),
-    Row("home_checked", IDLE_ISH, S.Fault, "INTERNAL: robot not at home, RESET sends it home",
-        guard="_not_at_home", action="_not_home_fault"),
-    Row("home_checked", IDLE_ISH, None,
-        "robot confirmed at home (only while ROBOT_READY is 1)", action="_home_checked"),
-    Row("home_checked", (S.Measuring, S.Moving, S.AwaitingWeld, S.Reset, S.Fault), None, STALE),
-)
-
-
-def _check_total(rows: Sequence[Row]) -> None:
-    """Every trigger in every state ends in an unguarded row: the table leaves nothing out."""
-    for trigger in TRIGGERS:
-        for state in State:
-            if not any(r.trigger == trigger and state in r.sources and r.guard is None
-                       for r in rows):
-                raise AssertionError(f"state table: no fallback row for {trigger} in {state.name}")
-
-
-_check_total(ROWS)
 
 
 # --- the machine --------------------------------------------------------------------------
@@ -395,9 +293,8 @@ class CellMachine:
             "dest": row.dest,
             "before": [partial(self._before, row)],
         }
-        if row.guard:
-            key = "unless" if row.guard.startswith("!") else "conditions"
-            spec[key] = [row.guard.lstrip("!")]
+        if row.guard is not None:
+            spec["conditions"] = [partial(row.guard.test, self)]
         return spec
 
     # public API
@@ -407,12 +304,12 @@ class CellMachine:
         if isinstance(inp, SafetyInput):
             self.previous_safety, self.safety = self.safety, inp.safety
         self.trigger(inp.trigger, inp=inp)  # type: ignore[attr-defined]
-        effects, self._effects = self._effects, []
-        return effects
+        return self.take_effects()
 
     def take_effects(self) -> list[Effect]:
-        """Effects queued outside `handle` (the start-up `VerifyHome`)."""
+        """Effects queued outside `handle` (the start-up `VerifyHome`), checked in order."""
         effects, self._effects = self._effects, []
+        split_urgent(effects)
         return effects
 
     @property
@@ -443,6 +340,9 @@ class CellMachine:
 
     def _safety_ok(self, ev: EventData) -> bool:
         return self.safety.all_ok
+
+    def _safety_lost(self, ev: EventData) -> bool:
+        return not self.safety.all_ok
 
     def _has_calibration(self, ev: EventData) -> bool:
         return self.calibrated
@@ -486,7 +386,7 @@ class CellMachine:
         if row.fault is not None:
             self._set_fault(row.fault, f"{row.trigger.upper()} refused in {self.state.name}")
         if row.action is not None:
-            getattr(self, row.action)(ev)
+            row.action(self, ev)
         elif row.dest is None:
             self._effects.append(Ignored(row.trigger, self.state, row.note))
 
@@ -610,12 +510,154 @@ class CellMachine:
             self._effects.append(Transitioned(State[tr.source], State[tr.dest], name))
 
 
+# --- the state table ---------------------------------------------------------------------
+
+#: what a row runs before the state changes (a `CellMachine` method, so mypy checks it)
+Action: TypeAlias = Callable[[CellMachine, EventData], None]
+
+
+@dataclass(frozen=True)
+class Guard:
+    """A row's condition: a `CellMachine` predicate and its words for the docs."""
+
+    test: Callable[[CellMachine, EventData], bool]
+    label: str  # the diagram's edge label
+    text: str  # the state table's "when" column
+
+
+CALIBRATING = Guard(CellMachine._calibrating, "calibrating", "calibration running")
+SAFETY_OK = Guard(CellMachine._safety_ok, "safety ok", "ESTOP_OK, GUARD_OK and ROBOT_READY are 1")
+SAFETY_LOST = Guard(CellMachine._safety_lost, "safety lost", "a safety bit is 0")
+START_REFUSED = Guard(CellMachine._start_refused, "refused",
+                      "a safety bit is 0, the robot is not confirmed at home,"
+                      " or the recipe is unknown")
+CALIBRATE_REFUSED = Guard(CellMachine._calibrate_refused, "refused",
+                          "a safety bit is 0 or the robot is not confirmed at home")
+CALIBRATION_UNSAFE = Guard(CellMachine._calibration_unsafe, "calibrating, safety lost",
+                           "calibration running and a safety bit is 0")
+WELD_UNSAFE = Guard(CellMachine._weld_unsafe, "ESTOP or ROBOT_READY lost",
+                    "ESTOP_OK or ROBOT_READY is 0")
+NOT_AT_HOME = Guard(CellMachine._not_at_home, "not at home",
+                    "robot away from home while ROBOT_READY is 1")
+HAS_CALIBRATION = Guard(CellMachine._has_calibration, "calibrated",
+                        "a valid calibration is loaded")
+
+
+@dataclass(frozen=True)
+class Row:
+    """One line of the state table; rows of a trigger are tried in order, first match wins.
+
+    `guard` is the row's condition; `action` runs before the state changes; `fault` is the
+    code of a fixed refusal. `dest` None means stay in the state (no exit/enter).
+    """
+
+    trigger: str
+    sources: tuple[State, ...]
+    dest: State | None
+    note: str
+    guard: Guard | None = None
+    action: Action | None = None
+    fault: FaultCode | None = None
+
+
+M = CellMachine
+
+STALE = "ignored: stale answer of an activity that was cancelled"
+ROWS: tuple[Row, ...] = (
+    # START
+    Row("start", IDLE_ISH, None, "ignored while calibrating (BUSY)", guard=CALIBRATING),
+    Row("start", (S.Idle,), S.Fault, "refused: NOT_CALIBRATED", fault=FaultCode.NOT_CALIBRATED),
+    Row("start", (S.Calibrated,), S.Fault,
+        "refused: ESTOP / GUARD_OPEN / ROBOT_NOT_READY (safety or robot not confirmed at home),"
+        " else UNKNOWN_RECIPE", guard=START_REFUSED, action=M._refuse_start),
+    Row("start", (S.Calibrated,), S.Measuring, "new cycle: collect the casting's window",
+        action=M._begin_cycle),
+    Row("start", (S.Measuring, S.Moving, S.AwaitingWeld, S.Reset), None,
+        "ignored: a cycle is running"),
+    Row("start", (S.Fault,), None, "ignored: RESET first"),
+    # WELD_DONE
+    Row("weld_done", (S.AwaitingWeld,), S.Reset, "robot goes HOME", guard=SAFETY_OK,
+        action=M._finish_weld),
+    Row("weld_done", (S.AwaitingWeld,), None,
+        "ignored while GUARD_OK is 0 (send it again once the guard is closed)"),
+    Row("weld_done", tuple(s for s in ALL if s != S.AwaitingWeld), None,
+        "ignored: not awaiting a weld"),
+    # RESET
+    Row("reset", (S.Fault,), S.Reset, "fault cleared, robot goes HOME", guard=SAFETY_OK,
+        action=M._clear_fault),
+    Row("reset", (S.Fault,), None, "ignored: stay in Fault until all safety bits are 1"),
+    Row("reset", tuple(s for s in ALL if s != S.Fault), None, "ignored: no fault to reset"),
+    # CALIBRATE
+    Row("calibrate", IDLE_ISH, None, "ignored: calibration already running", guard=CALIBRATING),
+    Row("calibrate", IDLE_ISH, S.Fault, "refused: ESTOP / GUARD_OPEN / ROBOT_NOT_READY",
+        guard=CALIBRATE_REFUSED, action=M._refuse_calibrate),
+    Row("calibrate", IDLE_ISH, None, "calibration starts (BUSY): collect the T-rod window",
+        action=M._begin_calibration),
+    Row("calibrate", (S.Measuring, S.Moving, S.AwaitingWeld, S.Reset, S.Fault), None,
+        "ignored: only from Idle or Calibrated"),
+    # safety bits changed
+    Row("safety_changed", IDLE_ISH, S.Fault,
+        "calibration aborted: ESTOP / GUARD_OPEN / ROBOT_NOT_READY",
+        guard=CALIBRATION_UNSAFE, action=M._safety_fault),
+    Row("safety_changed", IDLE_ISH, None,
+        "no fault: READY follows; ROBOT_READY 0 forgets the home position, 1 asks WHERE again",
+        action=M._idle_safety),
+    Row("safety_changed", (S.Measuring, S.Moving, S.Reset), S.Fault,
+        "ESTOP / GUARD_OPEN / ROBOT_NOT_READY (ESTOP wins)", guard=SAFETY_LOST,
+        action=M._safety_fault),
+    Row("safety_changed", (S.AwaitingWeld,), S.Fault, "ESTOP / ROBOT_NOT_READY",
+        guard=WELD_UNSAFE, action=M._safety_fault),
+    Row("safety_changed", (S.Measuring, S.Moving, S.Reset, S.AwaitingWeld), None,
+        "no fault (in AwaitingWeld the guard may open for welding; the robot holds still)"),
+    Row("safety_changed", (S.Fault,), None,
+        "noted (RESET needs all bits 1); a bit that falls sends STOP again",
+        action=M._stop_on_drop),
+    # any contract fault
+    Row("fault", tuple(s for s in ALL if s != S.Fault), S.Fault,
+        "STOP, the fault's code, the record", action=M._take_fault),
+    Row("fault", (S.Fault,), None, "STOP again and recorded; the first fault code stays",
+        action=M._fault_again),
+    # answers of activities
+    Row("calibration_done", IDLE_ISH, S.Calibrated, "calibration saved and in use",
+        guard=CALIBRATING, action=M._accept_calibration),
+    Row("calibration_done", ALL, None, STALE),
+    Row("measured", (S.Measuring,), S.Moving, "MOVE sent", guard=SAFETY_OK,
+        action=M._take_motion),
+    Row("measured", (S.Measuring,), S.Fault, "ESTOP / GUARD_OPEN / ROBOT_NOT_READY",
+        action=M._safety_fault),
+    Row("measured", tuple(s for s in ALL if s != S.Measuring), None, STALE),
+    Row("motion_done", (S.Moving,), S.AwaitingWeld, "IN_POSITION: the operator may weld"),
+    Row("motion_done", tuple(s for s in ALL if s != S.Moving), None, STALE),
+    Row("home_done", (S.Reset,), S.Calibrated, "at home; a finished cycle counts",
+        guard=HAS_CALIBRATION, action=M._home_reached),
+    Row("home_done", (S.Reset,), S.Idle, "at home, no calibration", action=M._home_reached),
+    Row("home_done", tuple(s for s in ALL if s != S.Reset), None, STALE),
+    Row("home_checked", IDLE_ISH, S.Fault, "INTERNAL: robot not at home, RESET sends it home",
+        guard=NOT_AT_HOME, action=M._not_home_fault),
+    Row("home_checked", IDLE_ISH, None,
+        "robot confirmed at home (only while ROBOT_READY is 1)", action=M._home_checked),
+    Row("home_checked", (S.Measuring, S.Moving, S.AwaitingWeld, S.Reset, S.Fault), None, STALE),
+)
+
+
+def _check_total(rows: Sequence[Row]) -> None:
+    """Every trigger in every state ends in an unguarded row: the table leaves nothing out."""
+    for trigger in TRIGGERS:
+        for state in State:
+            if not any(r.trigger == trigger and state in r.sources and r.guard is None
+                       for r in rows):
+                raise AssertionError(f"state table: no fallback row for {trigger} in {state.name}")
+
+
+_check_total(ROWS)
+
+
 # --- documentation, generated from ROWS ---------------------------------------------------
 
 
 def _row_label(row: Row) -> str:
-    if row.guard:
-        return f"{row.trigger} [{GUARDS[row.guard][0]}]"
+    if row.guard is not None:
+        return f"{row.trigger} [{row.guard.label}]"
     return f"{row.trigger} [else]" if _guarded_before(row, row.sources[0]) else row.trigger
 
 
@@ -648,7 +690,7 @@ def table() -> str:
                 "| input | when | goes to | what happens |", "|---|---|---|---|"]
         for row in ROWS:
             if state in row.sources:
-                when = GUARDS[row.guard][1] if row.guard else "otherwise" if _guarded_before(
+                when = row.guard.text if row.guard else "otherwise" if _guarded_before(
                     row, state) else "always"
                 dest = row.dest.name if row.dest is not None else "(stays)"
                 out.append(f"| `{row.trigger}` | {when} | {dest} | {row.note} |")
