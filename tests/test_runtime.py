@@ -17,7 +17,6 @@ import pytest
 import structlog
 from structlog.testing import capture_logs
 
-from cellctl import runtime as runtime_module
 from cellctl.calibration_store import CALIBRATION_FILE
 from cellctl.config import CellConfig, example_config_path, load_config
 from cellctl.contract import Command, StatusBit
@@ -27,7 +26,7 @@ from cellctl.logs import configure_logging
 from cellctl.record import schemas
 from cellctl.record.reader import RecordingReader
 from cellctl.record.writer import recording_files
-from cellctl.runtime import CellRuntime
+from cellctl.runtime import CellRuntime, activities, journal
 from cellctl.states import State
 from cellctl.systemd import Notifier, WatchdogFeeder
 from cellctl.transform import Oat, Transform
@@ -317,7 +316,7 @@ async def test_fault_stops_reaches_plc_and_record_then_reset(
     if case == "INTERNAL":
         def boom(*args: object) -> None:
             raise RuntimeError("boom in the solver")
-        monkeypatch.setattr(runtime_module, "solve_cycle", boom)
+        monkeypatch.setattr(activities, "solve_cycle", boom)
     if calibrate:
         await cell.operator.calibrate()
     robot = cell.sims.robot
@@ -412,14 +411,14 @@ async def test_robot_not_at_home_at_start_up_needs_a_reset(
 
 
 def test_id_sequence_only_goes_up_and_survives_a_restart(tmp_path: Path) -> None:
-    path = tmp_path / "state" / runtime_module.SEQUENCE_FILE
-    ids = runtime_module.IdSequence(path)
+    path = tmp_path / "state" / journal.SEQUENCE_FILE
+    ids = journal.IdSequence(path)
     assert [ids.next("cycle"), ids.next("cycle"), ids.next("calibration")] == [1, 2, 1]
-    again = runtime_module.IdSequence(path)  # the next process
+    again = journal.IdSequence(path)  # the next process
     assert (again.next("cycle"), again.next("calibration")) == (3, 2)
     path.write_text('{"cycle": -4, "calibration": 1}')
     with capture_logs() as logs:
-        damaged = runtime_module.IdSequence(path)
+        damaged = journal.IdSequence(path)
     assert damaged.next("cycle") == 1
     assert logs[0]["event"] == "id_sequence_reset" and "'cycle'" in logs[0]["reason"]
 
@@ -427,7 +426,7 @@ def test_id_sequence_only_goes_up_and_survives_a_restart(tmp_path: Path) -> None
 async def test_a_faulted_cycle_and_the_next_in_the_same_second_have_two_ids(
         cell: SimCell, monkeypatch: pytest.MonkeyPatch) -> None:
     await cell.operator.calibrate()
-    monkeypatch.setattr(runtime_module, "stamp", lambda t=None: "20250102T030405")
+    monkeypatch.setattr(journal, "stamp", lambda t=None: "20250102T030405")
     await markers_invalid(cell)  # the cycle faults: cycle_count stays 0
     await cell.operator.in_state(State.Fault)
     await recover(cell)
@@ -627,14 +626,14 @@ async def test_a_fault_during_the_calibration_save_leaves_the_previous_file(
     import time as time_module
 
     saving = threading.Event()
-    real_save = runtime_module.save_calibration
+    real_save = activities.save_calibration
 
     def slow_save(result: Any, path: Path) -> None:
         saving.set()
         time_module.sleep(0.4)
         real_save(result, path)
 
-    monkeypatch.setattr(runtime_module, "save_calibration", slow_save)
+    monkeypatch.setattr(activities, "save_calibration", slow_save)
     await cell.operator.ready()
     scene = cell.sims.scene  # the T-rod on the flange at home, as Operator.calibrate sets it
     scene.T_R0_R = cell.sims.robot.pose

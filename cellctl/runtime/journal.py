@@ -1,0 +1,312 @@
+"""The cycle journal: the runs (cycles and calibrations), their ids, and every call to the
+recorder.
+
+It holds the id of the run in progress, so no caller passes one by hand: whatever is
+recorded while a run is open carries its id, and so does every log line (a structlog
+processor). A run opens on the machine's word (`CycleStarted`, `Calibrate`) and is told
+when it ends (`CycleEnded`; the calibration activity is over); it then closes at
+`settle()`, which the core calls once the input that ended it has had all its effects:
+the run's last transition and its fault are part of it, and the flush (fsync) covers them.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections.abc import Callable, MutableMapping, Sequence
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any, Literal
+
+import structlog
+
+from cellctl.contract import State
+from cellctl.faults import FaultCode
+from cellctl.io.mocap import MarkerFrame
+from cellctl.io.plc_modbus import CommandEdge, PlcEvent, PlcLost, SafetyChanged, StatusBlock
+from cellctl.logs import add_processor
+from cellctl.record import Recorder
+from cellctl.transform import Oat
+
+log = structlog.get_logger()
+
+#: cycle phases, as the summary names them
+PHASES = {State.Measuring: "measure", State.Moving: "move", State.AwaitingWeld: "weld",
+          State.Reset: "home"}
+#: the cycle and calibration numbers, next to the calibration in the state dir
+SEQUENCE_FILE = "sequence.json"
+
+RunKind = Literal["cycle", "calibration"]
+Result = Literal["ok", "fault", "aborted"]
+
+
+def stamp(t: float | None = None) -> str:
+    """Wall-clock time as the ids and summaries write it: yyyymmddThhmmss (UTC)."""
+    return datetime.fromtimestamp(time.time() if t is None else t, UTC).strftime("%Y%m%dT%H%M%S")
+
+
+@dataclass(frozen=True)
+class RunId:
+    """The id of a cycle or a calibration; `str()` is the id as recorded and logged
+    (`<stamp>-<n>`, a calibration's with a `-calibration` suffix)."""
+
+    kind: RunKind
+    number: int
+    stamp: str
+
+    def __str__(self) -> str:
+        suffix = "-calibration" if self.kind == "calibration" else ""
+        return f"{self.stamp}-{self.number}{suffix}"
+
+
+class IdSequence:
+    """Cycle and calibration numbers that only go up, kept in `<state_dir>/sequence.json`.
+
+    With the UTC second of the start they make the ids, unique even when a faulted cycle
+    is followed by another within the same second (the cycle count does not advance on a
+    fault), and across restarts. The file is replaced at every new number, atomically but
+    without fsync: after a power cut the restart is seconds later, so the stamp keeps the
+    ids apart. A missing, damaged or unwritable file is logged and never stops the cell.
+    """
+
+    KINDS: tuple[RunKind, ...] = ("cycle", "calibration")
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.last: dict[str, int] = dict.fromkeys(self.KINDS, 0)
+        self._write_failed = False
+        try:
+            stored = json.loads(path.read_text(encoding="utf-8"))
+            for kind in self.KINDS:
+                value = stored[kind]
+                if not isinstance(value, int) or isinstance(value, bool) or value < 0:
+                    raise ValueError(f"{kind!r} must be a non-negative integer, got {value!r}")
+                self.last[kind] = value
+        except FileNotFoundError:
+            pass
+        except (OSError, ValueError, KeyError, TypeError) as err:
+            log.warning("id_sequence_reset", path=str(path), reason=f"{type(err).__name__}: {err}")
+
+    def next(self, kind: RunKind) -> int:
+        self.last[kind] += 1
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = self.path.with_name(self.path.name + ".tmp")
+            tmp.write_text(json.dumps(self.last), encoding="utf-8")
+            os.replace(tmp, self.path)
+            self._write_failed = False
+        except OSError as err:
+            if not self._write_failed:  # once per outage, not at every cycle
+                log.warning("id_sequence_not_saved", path=str(self.path), error=str(err))
+            self._write_failed = True
+        return self.last[kind]
+
+    def new_id(self, kind: RunKind) -> RunId:
+        return RunId(kind, self.next(kind), stamp())
+
+
+@dataclass
+class OpenCycle:
+    """What the cycle in progress did, for its summary (the recorder, the demo, the logs)."""
+
+    run: RunId
+    number: int
+    valve_code: int
+    started: float = field(default_factory=time.time)
+    t0: float = field(default_factory=time.monotonic)
+    phases: dict[str, float] = field(default_factory=dict)
+    phase: str | None = None
+    phase_t: float = 0.0
+    motion: Oat | None = None
+    solution: dict[str, Any] | None = None
+    result: Result | None = None
+    fault: dict[str, Any] | None = None
+    ended: float | None = None
+    duration: float | None = None
+
+    @property
+    def cycle_id(self) -> str:
+        return str(self.run)
+
+    def enter(self, phase: str | None, now: float) -> None:
+        if self.phase is not None:
+            self.phases[self.phase] = self.phases.get(self.phase, 0.0) + now - self.phase_t
+        self.phase, self.phase_t = phase, now
+
+    def finish(self, result: Result, fault: dict[str, Any] | None) -> None:
+        now = time.monotonic()
+        self.enter(None, now)
+        self.result, self.fault = result, fault
+        self.ended, self.duration = time.time(), now - self.t0
+
+    def summary(self) -> dict[str, Any]:
+        return {
+            "cycle_id": self.cycle_id, "valve_code": self.valve_code,
+            "started": datetime.fromtimestamp(self.started, UTC).isoformat(),
+            "ended": None if self.ended is None else datetime.fromtimestamp(
+                self.ended, UTC).isoformat(),
+            "phases": {k: round(v, 4) for k, v in self.phases.items()},
+            "result": self.result, "fault": self.fault, "motion": self.motion,
+            "duration_s": None if self.duration is None else round(self.duration, 4),
+        }
+
+
+class CycleJournal:
+    """The runs and the one door to the recorder (no other part of the runtime calls it)."""
+
+    def __init__(self, recorder: Recorder, ids: IdSequence) -> None:
+        self.recorder = recorder
+        self._ids = ids
+        #: the run in progress (a cycle or a calibration), None between runs
+        self.run: RunId | None = None
+        #: the cycle in progress, for its summary; None between cycles and in a calibration
+        self.cycle: OpenCycle | None = None
+        self._ending: tuple[Result, dict[str, Any] | None] | None = None
+        self._untap: list[Callable[[], None]] = []
+
+    # --- the recording ---------------------------------------------------------------------
+
+    def open(self) -> None:
+        """Open the recording (OSError on a log dir that cannot be written); from now on
+        every log line carries the run id (also from drivers' own tasks) and lands in /log."""
+        self.recorder.start()
+        self._untap = [add_processor(self._add_run_id),
+                       add_processor(self.recorder.structlog_processor)]
+
+    def close(self) -> None:
+        """Stop tapping the logs, finish the file (blocks: run it in a thread)."""
+        for untap in self._untap:
+            untap()
+        self._untap = []
+        self.recorder.close()
+
+    @property
+    def path(self) -> Path | None:
+        return self.recorder.path
+
+    @property
+    def run_id(self) -> str | None:
+        return None if self.run is None else str(self.run)
+
+    def _add_run_id(self, logger: Any, method: str,
+                    event_dict: MutableMapping[str, Any]) -> MutableMapping[str, Any]:
+        """structlog processor: the current run id on every line, from any task or thread
+        (context variables would miss the drivers' tasks, created before the run)."""
+        run = self.run
+        if run is not None:
+            event_dict.setdefault("cycle_id", str(run))
+        return event_dict
+
+    # --- runs ------------------------------------------------------------------------------
+
+    def begin_cycle(self, number: int, valve_code: int) -> None:
+        self.run = self._ids.new_id("cycle")
+        self.cycle = OpenCycle(self.run, number, valve_code)
+        self.cycle.enter(PHASES[State.Measuring], time.monotonic())
+        log.info("cycle_started", valve_code=valve_code, number=number)
+
+    def end_cycle(self, result: Result, fault: dict[str, Any] | None = None) -> None:
+        """The cycle ends with the current input: it closes at `settle()`."""
+        if self.cycle is not None:
+            self._ending = (result, fault)
+
+    def begin_calibration(self) -> None:
+        self.run = self._ids.new_id("calibration")
+
+    def end_calibration(self) -> None:
+        """The calibration activity is over (answered or cancelled): closes at `settle()`."""
+        if self.run is not None and self.run.kind == "calibration":
+            self._ending = ("ok", None)
+
+    def abort(self, reason: str) -> None:
+        """Close whatever run is open now (cellctl shuts down)."""
+        if self.cycle is not None:
+            self.end_cycle("aborted", {"reason": reason})
+        else:
+            self.end_calibration()
+        self.settle()
+
+    def settle(self) -> None:
+        """Close the run that the last input ended: summary, end of cycle (chunk and fsync)."""
+        if self._ending is None or self.run is None:
+            return
+        (result, fault), self._ending = self._ending, None
+        run, cycle, self.cycle = self.run, self.cycle, None
+        if cycle is not None:
+            cycle.finish(result, fault)
+            summary = cycle.summary()
+            log.info("cycle_ended", result=result, duration_s=round(cycle.duration or 0.0, 3),
+                     phases=summary["phases"], fault=fault)
+            self.recorder.cycle_summary(summary)
+        self.recorder.end_cycle(str(run))  # last: the flush (and fsync) covers the run
+        self.run = None
+
+    # --- what happens, recorded under the run's id ------------------------------------------
+
+    def transition(self, source: State, dest: State, trigger: str) -> None:
+        log.info("transition", source=source.name, dest=dest.name, trigger=trigger)
+        self.recorder.transition(self.run_id, source.name, dest.name, trigger)
+        if self.cycle is not None:
+            self.cycle.enter(PHASES.get(dest), time.monotonic())
+
+    def fault(self, code: FaultCode, reason: str, state: State, latched: bool) -> None:
+        log.error("fault", code=int(code), fault=code.name, reason=reason, state=state.name,
+                  latched=latched)
+        self.recorder.fault(self.run_id, int(code), code.name, reason, state.name)
+
+    def plc_in(self, event: PlcEvent) -> None:
+        values: dict[str, Any]
+        if isinstance(event, CommandEdge):
+            values = {"command": event.command.name, "valve_code": event.valve_code,
+                      "safety": event.safety.to_register()}
+        elif isinstance(event, SafetyChanged):
+            values = {"safety": event.safety.to_register(), "estop_ok": event.safety.estop_ok,
+                      "guard_ok": event.safety.guard_ok,
+                      "robot_ready": event.safety.robot_ready}
+        elif isinstance(event, PlcLost):
+            values = {"link": "lost", "reason": event.reason}
+        else:
+            values = {"link": "restored"}
+        self.recorder.plc("in", values)
+
+    def plc_out(self, block: StatusBlock) -> None:
+        self.recorder.plc("out", {
+            "state": block.state, "status": block.status, "fault_code": block.fault_code,
+            "cycle_count": block.cycle_count,
+            "last_motion": None if block.last_motion is None else list(block.last_motion)})
+
+    def robot_line(self, direction: Literal["tx", "rx"], line: str) -> None:
+        self.recorder.robot_line(self.run_id, direction, line)
+        if direction == "tx" and line.startswith("STOP "):
+            try:
+                seq = int(line.split()[1])
+            except (ValueError, IndexError):
+                return
+            self.recorder.motion(self.run_id, "stop", None, seq)
+
+    def motion(self, kind: Literal["move", "home"], oat: Oat | None, seq: int) -> None:
+        if kind == "move" and self.cycle is not None:
+            self.cycle.motion = oat
+        self.recorder.motion(self.run_id, kind, oat, seq)
+
+    def mocap_frames(self, window: Literal["calibration", "measure"],
+                     frames: Sequence[MarkerFrame]) -> None:
+        for f in frames:
+            self.recorder.mocap_frame(self.run_id, window, f.frame, f.t_source, f.t_receive,
+                                      f.markers)
+
+    def solution(self, valve_code: int, recipe: dict[str, Any], solution: dict[str, Any],
+                 calibration: dict[str, Any], *, taken: bool) -> None:
+        """A solved cycle; `taken` False: refused (out of limits), recorded all the same."""
+        self.recorder.solution(self.run_id, valve_code, recipe, solution, calibration)
+        if taken and self.cycle is not None:
+            self.cycle.solution = solution
+
+    def calibration_result(self, result: dict[str, Any] | None, error: str | None) -> None:
+        self.recorder.calibration_result(self.run_id, result, error)
+
+    def set_calibration(self, calibration: dict[str, Any]) -> None:
+        """The calibration now in use (the recording's metadata follows it)."""
+        self.recorder.set_calibration(calibration)
