@@ -6,7 +6,10 @@ from __future__ import annotations
 import asyncio
 import io
 import json
+import os
 import re
+import signal
+import socket
 import threading
 from collections.abc import AsyncIterator, Awaitable, Callable
 from pathlib import Path
@@ -18,6 +21,7 @@ import structlog
 from structlog.testing import capture_logs
 
 from cellctl.calibration_store import CALIBRATION_FILE
+from cellctl.commands import run as run_command
 from cellctl.config import CellConfig, example_config_path, load_config
 from cellctl.contract import Command, StatusBit
 from cellctl.demo import Operator, SimCell, Sims, sim_cell
@@ -554,6 +558,42 @@ async def test_watchdog_is_fed_while_the_plc_poll_loop_turns_even_when_the_plc_i
         released.set()
         await rt.close()
         await sims.stop()
+
+
+async def test_no_watchdog_ping_follows_stopping(
+        tmp_path: Path, base: CellConfig, monkeypatch: pytest.MonkeyPatch) -> None:
+    """`cellctl run` stops the watchdog before it says STOPPING=1 (a ping every 5 ms here,
+    so a feeder still running during close() would be heard after it)."""
+    sims = await Sims.start(base, speed_scale=1.0, rate_hz=200.0)
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    sock.bind(str(tmp_path / "notify.sock"))
+    sock.setblocking(False)
+    for key, value in {"NOTIFY_SOCKET": str(tmp_path / "notify.sock"), "WATCHDOG_USEC": "10000",
+                       "STATE_DIRECTORY": str(tmp_path / "sd"),
+                       "LOGS_DIRECTORY": str(tmp_path / "ld")}.items():
+        monkeypatch.setenv(key, value)
+    messages: list[str] = []
+
+    async def listen() -> None:
+        loop = asyncio.get_running_loop()
+        while True:
+            messages.append((await loop.sock_recv(sock, 4096)).decode())
+
+    listener = asyncio.create_task(listen())
+    cfg = sims.config(base)  # a poll every 2 ms: the feeder has progress at every ping
+    cfg = cfg.model_copy(update={"plc": cfg.plc.model_copy(update={"poll_period": 0.002})})
+    serving = asyncio.create_task(run_command.serve(cfg))
+    try:
+        await until(lambda: any("WATCHDOG=1" in m for m in messages), "a watchdog ping")
+        os.kill(os.getpid(), signal.SIGTERM)  # serve() took SIGTERM over from the default
+        assert await asyncio.wait_for(serving, 10.0) == 0
+        await asyncio.sleep(0.05)
+    finally:
+        serving.cancel()
+        listener.cancel()
+        sock.close()
+        await sims.stop()
+    assert "STOPPING=1" in messages[-1], messages[-3:]
 
 
 # --- review findings: a stale safety picture, a robot back mid-motion, a dead task ----------

@@ -3,12 +3,14 @@
 A config that does not validate is refused whole (exit 2, every problem printed): the
 cell never runs on half a config. systemd: READY once the drivers are up, WATCHDOG only
 while the PLC poll loop advances, STATUS on every change of the status block, STOPPING on
-SIGTERM. SIGTERM / SIGINT stop a moving robot, close the recording and exit 0.
+SIGTERM, after the last WATCHDOG. SIGTERM / SIGINT stop a moving robot, close the
+recording and exit 0.
 """
 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import signal
 from typing import Any
 
@@ -73,8 +75,12 @@ async def serve(cfg: Any) -> int:
              state_dir=str(state_dir), log_dir=str(log_dir))
     await stop.wait()
     log.info("stopping", reason="signal")
+    # no WATCHDOG=1 after STOPPING=1: systemd stops watching a unit that is stopping, and
+    # the last word it hears is that the cell stops
+    watchdog.cancel()
+    with contextlib.suppress(asyncio.CancelledError):
+        await watchdog
     notifier.stopping("stopping: robot stop, closing the recording")
     await runtime.close()
-    watchdog.cancel()
     notifier.close()
     return 0
