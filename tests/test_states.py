@@ -336,6 +336,23 @@ def test_state_table_rejects_a_missing_row() -> None:
         states._check_total(rows)
 
 
+def test_stop_and_cancel_lead_and_a_late_one_is_a_bug() -> None:
+    fault = FaultRaised(FaultCode.ESTOP, "x", State.Moving)
+    assert states.split_urgent([Stop("x"), Cancel(), fault]) == ([Stop("x"), Cancel()], [fault])
+    assert states.split_urgent([fault]) == ([], [fault])
+    with pytest.raises(AssertionError, match="effect order: Stop"):
+        states.split_urgent([fault, Stop("x")])
+
+
+def test_guards_and_actions_are_machine_methods_with_their_doc_words() -> None:
+    for row in states.ROWS:
+        if row.guard is not None:
+            assert getattr(CellMachine, row.guard.test.__name__) is row.guard.test
+            assert row.guard.label and row.guard.text
+        if row.action is not None:
+            assert getattr(CellMachine, row.action.__name__) is row.action
+
+
 def _doc_block(name: str) -> str:
     text = DOC.read_text(encoding="utf-8")
     match = re.search(rf"<!-- {name}:begin -->\n(.*?)<!-- {name}:end -->", text, re.S)
