@@ -163,7 +163,9 @@ class CycleJournal:
         self.run: RunId | None = None
         #: the cycle in progress, for its summary; None between cycles and in a calibration
         self.cycle: OpenCycle | None = None
-        self._ending: tuple[Result, dict[str, Any] | None] | None = None
+        #: the current input ended the run (it closes at `settle`), and a cycle's outcome
+        self._ended = False
+        self._outcome: tuple[Result, dict[str, Any] | None] = ("ok", None)
         self._untap: list[Callable[[], None]] = []
 
     # --- the recording ---------------------------------------------------------------------
@@ -210,7 +212,7 @@ class CycleJournal:
     def end_cycle(self, result: Result, fault: dict[str, Any] | None = None) -> None:
         """The cycle ends with the current input: it closes at `settle()`."""
         if self.cycle is not None:
-            self._ending = (result, fault)
+            self._ended, self._outcome = True, (result, fault)
 
     def begin_calibration(self) -> None:
         self.run = self._ids.new_id("calibration")
@@ -218,7 +220,7 @@ class CycleJournal:
     def end_calibration(self) -> None:
         """The calibration activity is over (answered or cancelled): closes at `settle()`."""
         if self.run is not None and self.run.kind == "calibration":
-            self._ending = ("ok", None)
+            self._ended = True
 
     def abort(self, reason: str) -> None:
         """Close whatever run is open now (cellctl shuts down)."""
@@ -230,11 +232,12 @@ class CycleJournal:
 
     def settle(self) -> None:
         """Close the run that the last input ended: summary, end of cycle (chunk and fsync)."""
-        if self._ending is None or self.run is None:
+        if not self._ended or self.run is None:
             return
-        (result, fault), self._ending = self._ending, None
+        self._ended = False
         run, cycle, self.cycle = self.run, self.cycle, None
         if cycle is not None:
+            result, fault = self._outcome
             cycle.finish(result, fault)
             summary = cycle.summary()
             log.info("cycle_ended", result=result, duration_s=round(cycle.duration or 0.0, 3),
