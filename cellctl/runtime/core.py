@@ -58,8 +58,9 @@ COMMAND_INPUTS: dict[Command, Callable[[CommandEdge], states.Input]] = {
 }
 #: how long `close` waits for the ACK of a shutdown STOP
 STOP_ACK_WAIT = 0.5
-#: commands as the Ignored effect names them (the rest are the machine's own inputs)
-COMMAND_TRIGGERS = ("start", "weld_done", "reset", "calibrate")
+#: the PLC commands' triggers: an ignored one is logged at info, other inputs at debug
+COMMAND_TRIGGERS = frozenset(t.trigger for t in (
+    states.StartCmd, states.WeldDoneCmd, states.ResetCmd, states.CalibrateCmd))
 
 
 def plc_inputs(event: PlcEvent, safety_now: Safety) -> list[states.Input]:
