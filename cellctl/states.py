@@ -526,8 +526,8 @@ class Guard:
 
 
 CALIBRATING = Guard(CellMachine._calibrating, "calibrating", "calibration running")
-SAFETY_OK = Guard(CellMachine._safety_ok, "safety ok", "ESTOP_OK, GUARD_OK and ROBOT_READY are 1")
-SAFETY_LOST = Guard(CellMachine._safety_lost, "safety lost", "a safety bit is 0")
+SAFE = Guard(CellMachine._safety_ok, "safety ok", "ESTOP_OK, GUARD_OK and ROBOT_READY are 1")
+UNSAFE = Guard(CellMachine._safety_lost, "safety lost", "a safety bit is 0")
 START_REFUSED = Guard(CellMachine._start_refused, "refused",
                       "a safety bit is 0, the robot is not confirmed at home,"
                       " or the recipe is unknown")
@@ -576,14 +576,14 @@ ROWS: tuple[Row, ...] = (
         "ignored: a cycle is running"),
     Row("start", (S.Fault,), None, "ignored: RESET first"),
     # WELD_DONE
-    Row("weld_done", (S.AwaitingWeld,), S.Reset, "robot goes HOME", guard=SAFETY_OK,
+    Row("weld_done", (S.AwaitingWeld,), S.Reset, "robot goes HOME", guard=SAFE,
         action=M._finish_weld),
     Row("weld_done", (S.AwaitingWeld,), None,
         "ignored while GUARD_OK is 0 (send it again once the guard is closed)"),
     Row("weld_done", tuple(s for s in ALL if s != S.AwaitingWeld), None,
         "ignored: not awaiting a weld"),
     # RESET
-    Row("reset", (S.Fault,), S.Reset, "fault cleared, robot goes HOME", guard=SAFETY_OK,
+    Row("reset", (S.Fault,), S.Reset, "fault cleared, robot goes HOME", guard=SAFE,
         action=M._clear_fault),
     Row("reset", (S.Fault,), None, "ignored: stay in Fault until all safety bits are 1"),
     Row("reset", tuple(s for s in ALL if s != S.Fault), None, "ignored: no fault to reset"),
@@ -603,7 +603,7 @@ ROWS: tuple[Row, ...] = (
         "no fault: READY follows; ROBOT_READY 0 forgets the home position, 1 asks WHERE again",
         action=M._idle_safety),
     Row("safety_changed", (S.Measuring, S.Moving, S.Reset), S.Fault,
-        "ESTOP / GUARD_OPEN / ROBOT_NOT_READY (ESTOP wins)", guard=SAFETY_LOST,
+        "ESTOP / GUARD_OPEN / ROBOT_NOT_READY (ESTOP wins)", guard=UNSAFE,
         action=M._safety_fault),
     Row("safety_changed", (S.AwaitingWeld,), S.Fault, "ESTOP / ROBOT_NOT_READY",
         guard=WELD_UNSAFE, action=M._safety_fault),
@@ -621,7 +621,7 @@ ROWS: tuple[Row, ...] = (
     Row("calibration_done", IDLE_ISH, S.Calibrated, "calibration saved and in use",
         guard=CALIBRATING, action=M._accept_calibration),
     Row("calibration_done", ALL, None, STALE),
-    Row("measured", (S.Measuring,), S.Moving, "MOVE sent", guard=SAFETY_OK,
+    Row("measured", (S.Measuring,), S.Moving, "MOVE sent", guard=SAFE,
         action=M._take_motion),
     Row("measured", (S.Measuring,), S.Fault, "ESTOP / GUARD_OPEN / ROBOT_NOT_READY",
         action=M._safety_fault),
