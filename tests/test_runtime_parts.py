@@ -1,10 +1,11 @@
 """The runtime's parts on their own: the journal against a real recorder and file, the
-activities and the motion gate against fake drivers (the e2e runs are in test_runtime.py)."""
+activities, the motion gate and the supervisor against fake drivers (the runs against the
+simulators are in test_runtime.py)."""
 
 from __future__ import annotations
 
 import asyncio
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -14,13 +15,16 @@ import structlog
 from cellctl.config import CellConfig, example_config_path, load_config
 from cellctl.contract import Safety, State
 from cellctl.faults import CellFault, FaultCode
+from cellctl.io.backoff import Backoff
 from cellctl.io.mocap import MarkerFrame
 from cellctl.io.robot import Motion
 from cellctl.record import Recorder, RunMetadata, schemas
 from cellctl.record.reader import RecordingReader
 from cellctl.runtime.activities import Activities, MotionGate
 from cellctl.runtime.journal import CycleJournal, IdSequence, RunId
+from cellctl.runtime.supervisor import Supervisor
 from cellctl.states import HomeChecked, HomeDone, MotionDone
+from cellctl.systemd import Notifier, WatchdogFeeder
 from cellctl.transform import Oat
 
 OK = Safety(True, True, True)
@@ -219,3 +223,99 @@ async def test_a_refused_calibration_is_recorded_and_nothing_is_saved(
     assert acts.calibration is None and not (tmp_path / "calibration.json").exists()
     [result] = read(journal, schemas.CALIBRATION)
     assert result["error"] == str(err.value) and result["cycle_id"] == str(journal.run)
+
+
+# --- the supervisor, with fake drivers ---------------------------------------------------------
+
+
+class FakePolls:
+    """A PLC poll loop that turns while `turning`."""
+
+    def __init__(self) -> None:
+        self.polls, self.turning = 0, True
+
+    async def run(self) -> None:
+        while True:
+            await asyncio.sleep(0.002)
+            self.polls += self.turning
+
+
+class FakeLink:
+    """A robot link that fails `failures` times, then connects."""
+
+    def __init__(self, failures: int) -> None:
+        self.backoff = Backoff(0.01, 0.01)
+        self.failures, self.attempts = failures, 0
+        self.endpoint = "fake"
+
+    async def connect(self) -> None:
+        self.attempts += 1
+        if self.attempts <= self.failures:
+            raise CellFault("refused", FaultCode.ROBOT_LOST)
+
+
+async def eventually(condition: Callable[[], bool], what: str) -> None:
+    for _ in range(400):
+        if condition():
+            return
+        await asyncio.sleep(0.005)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+class Feeder(WatchdogFeeder):
+    def __init__(self) -> None:
+        super().__init__(Notifier({}), interval=0.08)  # the supervisor looks every 10 ms
+        self.calls = 0
+
+    def progress(self) -> None:
+        self.calls += 1
+
+
+async def test_a_task_that_ends_is_reported_once_and_starves_the_watchdog() -> None:
+    plc, feeder, dead = FakePolls(), Feeder(), list[str]()
+    sup = Supervisor(plc, FakeLink(0), watchdog=feeder, on_dead=dead.append,
+                     on_relinked=lambda: None)
+    ended = asyncio.Event()
+
+    async def short_lived() -> None:
+        await ended.wait()
+        raise RuntimeError("pump broke")
+
+    sup.start({"cell-plc-events": plc.run(), "cell-short": short_lived()})
+    try:
+        await eventually(lambda: feeder.calls >= 3, "the watchdog fed")
+        assert dead == []
+        plc.turning = False
+        await asyncio.sleep(0.05)
+        calls = feeder.calls
+        await asyncio.sleep(0.1)
+        assert feeder.calls == calls, "a poll loop that does not turn starves the watchdog"
+        plc.turning = True
+        await eventually(lambda: feeder.calls > calls, "the watchdog fed again")
+        ended.set()
+        await eventually(lambda: bool(dead), "the death reported")
+        assert dead == ["cell-short ended: RuntimeError('pump broke')"]
+        assert sup.dead_task == "cell-short"
+        calls = feeder.calls
+        await asyncio.sleep(0.1)
+        assert feeder.calls == calls, "a dead task starves the watchdog"
+    finally:
+        await sup.stop()
+    assert dead == ["cell-short ended: RuntimeError('pump broke')"], "stop() is no death"
+
+
+async def test_a_lost_robot_link_is_retried_until_it_is_back() -> None:
+    link, relinked = FakeLink(failures=3), list[int]()
+    sup = Supervisor(FakePolls(), link, watchdog=None, on_dead=lambda reason: None,
+                     on_relinked=lambda: relinked.append(link.attempts))
+    sup.start({})
+    try:
+        await asyncio.sleep(0.05)
+        assert link.attempts == 0, "no reconnect while the link is up"
+        sup.robot_lost()
+        await eventually(lambda: bool(relinked), "the link back")
+        assert relinked == [4]
+        await asyncio.sleep(0.05)
+        assert link.attempts == 4
+    finally:
+        await sup.stop()
