@@ -512,6 +512,7 @@ class CellMachine:
 
 # --- the state table ---------------------------------------------------------------------
 
+M = CellMachine  # the rows name the machine's methods: M._safety_ok, M._begin_cycle, ...
 #: what a row runs before the state changes (a `CellMachine` method, so mypy checks it)
 Action: TypeAlias = Callable[[CellMachine, EventData], None]
 
@@ -525,21 +526,21 @@ class Guard:
     text: str  # the state table's "when" column
 
 
-CALIBRATING = Guard(CellMachine._calibrating, "calibrating", "calibration running")
-SAFE = Guard(CellMachine._safety_ok, "safety ok", "ESTOP_OK, GUARD_OK and ROBOT_READY are 1")
-UNSAFE = Guard(CellMachine._safety_lost, "safety lost", "a safety bit is 0")
-START_REFUSED = Guard(CellMachine._start_refused, "refused",
+CALIBRATING = Guard(M._calibrating, "calibrating", "calibration running")
+SAFE = Guard(M._safety_ok, "safety ok", "ESTOP_OK, GUARD_OK and ROBOT_READY are 1")
+UNSAFE = Guard(M._safety_lost, "safety lost", "a safety bit is 0")
+START_REFUSED = Guard(M._start_refused, "refused",
                       "a safety bit is 0, the robot is not confirmed at home,"
                       " or the recipe is unknown")
-CALIBRATE_REFUSED = Guard(CellMachine._calibrate_refused, "refused",
+CALIBRATE_REFUSED = Guard(M._calibrate_refused, "refused",
                           "a safety bit is 0 or the robot is not confirmed at home")
-CALIBRATION_UNSAFE = Guard(CellMachine._calibration_unsafe, "calibrating, safety lost",
+CALIBRATION_UNSAFE = Guard(M._calibration_unsafe, "calibrating, safety lost",
                            "calibration running and a safety bit is 0")
-WELD_UNSAFE = Guard(CellMachine._weld_unsafe, "ESTOP or ROBOT_READY lost",
+WELD_UNSAFE = Guard(M._weld_unsafe, "ESTOP or ROBOT_READY lost",
                     "ESTOP_OK or ROBOT_READY is 0")
-NOT_AT_HOME = Guard(CellMachine._not_at_home, "not at home",
+NOT_AT_HOME = Guard(M._not_at_home, "not at home",
                     "robot away from home while ROBOT_READY is 1")
-HAS_CALIBRATION = Guard(CellMachine._has_calibration, "calibrated",
+HAS_CALIBRATION = Guard(M._has_calibration, "calibrated",
                         "a valid calibration is loaded")
 
 
@@ -559,8 +560,6 @@ class Row:
     action: Action | None = None
     fault: FaultCode | None = None
 
-
-M = CellMachine
 
 STALE = "ignored: stale answer of an activity that was cancelled"
 ROWS: tuple[Row, ...] = (
