@@ -17,6 +17,7 @@ import time
 from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Protocol
 
 import structlog
 
@@ -29,15 +30,24 @@ from cellctl.contract import (
     REG_FAULT_CODE,
     REG_LAST_MOTION,
     REG_PC_HEARTBEAT,
-    REG_PLC_HEARTBEAT,
     REG_STATE,
     REG_STATUS,
     SAFETY_NONE,
     Command,
     Safety,
 )
+from cellctl.io import modbus_link, plc_health
 from cellctl.io.backoff import Backoff
-from cellctl.io.modbus_link import REQUEST_SLACK, ModbusLink, ModbusLinkError, open_link
+from cellctl.io.modbus_link import ModbusLinkError
+from cellctl.io.plc_health import (
+    HealthEvent,
+    HealthLimits,
+    Input,
+    LinkHealth,
+    LinkState,
+    PlcLost,
+    PlcRestored,
+)
 from cellctl.transform import Oat
 
 log = structlog.get_logger()
@@ -118,22 +128,20 @@ class SafetyChanged:
     t: float
 
 
-@dataclass(frozen=True)
-class PlcLost:
-    """The link failed or the PLC heartbeat went stale; safety reads all-false from now on."""
-
-    reason: str
-    t: float
-
-
-@dataclass(frozen=True)
-class PlcRestored:
-    """Link up and PLC heartbeat moving (also sent the first time the PLC becomes healthy)."""
-
-    t: float
-
-
 PlcEvent = CommandEdge | SafetyChanged | PlcLost | PlcRestored
+
+
+class PlcLink(Protocol):
+    """What the poll needs of a Modbus connection (`modbus_link.ModbusLink`): blocking
+    requests, one at a time; a failed one raises ModbusLinkError and the link is dropped."""
+
+    def read_holding_registers(self, address: int, count: int) -> list[int]: ...
+    def write_registers(self, address: int, values: Sequence[int]) -> None: ...
+    def close(self) -> None: ...
+
+
+#: opens a link to the PLC of a config (`where` names it in errors); raises OSError
+OpenLink = Callable[[PlcConfig, str], PlcLink]
 
 
 class _LinkError(Exception):
@@ -147,12 +155,20 @@ class PlcClient:
     (cellctl.io.modbus_link): 50 polls a second through the event loop cost more CPU than
     the whole rest of the idle controller. The loop sees the driver through attributes the
     thread replaces whole and through `events`, which reach the loop that called `start()`
-    in the order they were emitted. A health watch on the loop does not trust the thread:
-    `connected` and `safety` go false the moment the last heartbeat change seen is older
-    than the watchdog, and a poll thread that stops making progress is a PlcLost.
+    in the order they were emitted. The link's health is one `LinkState`
+    (cellctl.io.plc_health), changed only by `plc_health.step` under one lock, by the poll
+    thread (each reading, each failure) and by a health watch on the loop that does not
+    trust the thread: `connected` and `safety` go false the moment the last heartbeat change
+    seen is older than the watchdog, and a poll thread that stops making progress is a
+    PlcLost.
+
+    `open_link` and `clock` are what the driver needs of the world: a Modbus connection
+    (the real one by default) and monotonic seconds (`time.monotonic`), for every time
+    reading the driver takes.
     """
 
-    def __init__(self, cfg: PlcConfig) -> None:
+    def __init__(self, cfg: PlcConfig, *, open_link: OpenLink = modbus_link.open_link,
+                 clock: Callable[[], float] = time.monotonic) -> None:
         self.cfg = cfg
         self.events: asyncio.Queue[PlcEvent] = asyncio.Queue()
         #: recent poll round trips (read + write, seconds), for diagnostics and bench/io.py
@@ -160,27 +176,22 @@ class PlcClient:
         #: turns of the poll loop: polls, connection attempts, and every BACKOFF_TICK of a
         #: reconnect backoff. It stops only when the loop hangs (the systemd watchdog's cue)
         self.polls = 0
+        self._open_link = open_link
+        self._clock = clock
+        self._limits = HealthLimits.from_config(cfg)
         self._status = StatusBlock()
         self._written: tuple[StatusBlock, int] | None = None  # (status, ack) last written
         self._pc_heartbeat = 0
         self._ack = 0
         self._prev_cmd = 0  # command bits of the previous poll
-        self._safety = SAFETY_NONE  # as last read, healthy or not
-        self._live_safety = SAFETY_NONE  # what `safety` shows while healthy
-        self._reported_safety = SAFETY_NONE
         self._valve_code = 0
-        self._hb_value: int | None = None
-        self._hb_changed_at: float | None = None  # None: no change seen since connect
-        self._fresh_until = -math.inf  # last heartbeat change seen + watchdog
-        self._healthy = False
-        self._reported = False  # any PlcLost/PlcRestored sent yet
-        self._resync = False  # a loss was declared: see the heartbeat change anew
-        #: health changes (healthy, reported, live and reported safety, the lost/restored
-        #: events) come from the poll thread and from the loop's health watch
+        #: the health and the safety shown while HEALTHY (reported by the last
+        #: SafetyChanged): changed by the poll thread and the loop's health watch, under it
         self._health_lock = threading.Lock()
-        self._last_error = "no connection attempt yet"
+        self._health = plc_health.starting(clock(), self._limits)
+        self._shown_safety = SAFETY_NONE
         self._backoff = Backoff(cfg.reconnect_min, cfg.reconnect_max)
-        self._link: ModbusLink | None = None
+        self._link: PlcLink | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._thread: threading.Thread | None = None
         self._watch: asyncio.TimerHandle | None = None
@@ -195,13 +206,14 @@ class PlcClient:
         return f"modbus rtu {c.serial_port} {line} unit {c.unit_id}"
 
     @property
-    def _heartbeat_name(self) -> str:
-        return f"PLC heartbeat (register {self.cfg.command_base + REG_PLC_HEARTBEAT})"
+    def link_state(self) -> LinkState:
+        """The link's state now (docs/plc.md, "Link states"); STALE is the clock's verdict."""
+        return self._health.at(self._clock())
 
     @property
     def safety(self) -> Safety:
         """Latest safety bits; all false while the PLC is lost or its reading is stale."""
-        return self._live_safety if self.connected else SAFETY_NONE
+        return self._shown_safety if self.connected else SAFETY_NONE
 
     @property
     def valve_code(self) -> int:
@@ -210,40 +222,36 @@ class PlcClient:
     @property
     def connected(self) -> bool:
         """Link up and the PLC heartbeat seen changing within the watchdog, now."""
-        return self._healthy and time.monotonic() <= self._fresh_until
-
-    @property
-    def _max_poll_time(self) -> float:
-        """Twice the longest a live poll thread takes to see what happened at an instant
-        (its sleep, then a write and a read that each wait at most the request timeout)."""
-        return 2 * (self.cfg.poll_period + 2 * (self.cfg.request_timeout + REQUEST_SLACK))
+        return self.link_state is LinkState.HEALTHY
 
     async def start(self) -> None:
         """Start polling; PlcLost follows if the PLC is not healthy within the watchdog."""
-        self._loop = loop = asyncio.get_running_loop()
-        self._watch = loop.call_later(self.cfg.watchdog, self._watch_health)
+        self._loop = asyncio.get_running_loop()
+        now = self._clock()
+        with self._health_lock:
+            self._health = plc_health.starting(now, self._limits)
+        self._schedule_watch(now)
         self._thread = threading.Thread(target=self._thread_main, name="plc-poll", daemon=True)
         self._thread.start()
 
     async def close(self) -> None:
         """Stop polling and drop the link (no PlcLost for a deliberate close).
 
-        Waits for the poll in flight (bounded by its request timeouts) and its sleep.
+        CLOSED at once: nothing is emitted from here on. Waits for the poll in flight
+        (bounded by its request timeouts) and its sleep.
         """
         self._closing.set()
+        self._change(Input.CLOSE, self._clock())
         if self._watch is not None:
             self._watch.cancel()
             self._watch = None
         thread, self._thread = self._thread, None
         if thread is not None:
-            give_up = time.monotonic() + 2 * self._max_poll_time
-            while thread.is_alive() and time.monotonic() < give_up:
+            give_up = self._clock() + 2 * self._limits.max_poll_time
+            while thread.is_alive() and self._clock() < give_up:
                 await asyncio.sleep(0.005)
             if thread.is_alive():
                 log.error("plc_poll_thread_hangs", where=self.where)
-        with self._health_lock:
-            self._healthy = False
-            self._live_safety = SAFETY_NONE
 
     async def next_event(self) -> PlcEvent:
         return await self.events.get()
@@ -256,22 +264,17 @@ class PlcClient:
 
     def _watch_health(self) -> None:
         """What the poll thread cannot report itself: no healthy PLC after start, or a poll
-        thread stuck (a live one sees a stale heartbeat well within `_max_poll_time`)."""
-        assert self._loop is not None
-        now = time.monotonic()
+        thread stuck (a live one sees a stale heartbeat well within the max poll time)."""
+        now = self._clock()
         try:
-            self._lost(f"no healthy PLC within the watchdog after start: {self._last_error}",
-                       now, only_if=lambda: not self._reported)
-            self._lost(f"the PLC poll made no progress: {self._heartbeat_name} not read for "
-                       f"{now - self._fresh_until + self.cfg.watchdog:.2f} s", now,
-                       only_if=lambda: now > self._fresh_until + self._max_poll_time)
+            self._change(Input.WATCH, now)
         finally:
-            if self._healthy:  # look again when a live thread would have reported it
-                delay = max(self._fresh_until + self._max_poll_time - now, 0.01)
-            else:  # nothing to watch until the thread reports the PLC back
-                delay = self.cfg.watchdog / 2
-            if not self._closing.is_set():
-                self._watch = self._loop.call_later(delay, self._watch_health)
+            self._schedule_watch(now)
+
+    def _schedule_watch(self, now: float) -> None:
+        delay = plc_health.watch_delay(self._health, now, self._limits)
+        if delay is not None and self._loop is not None:
+            self._watch = self._loop.call_later(delay, self._watch_health)
 
     # -- the poll thread ------------------------------------------------------------------
 
@@ -286,7 +289,8 @@ class PlcClient:
                     log.exception("plc_poll_failed", where=self.where)
                 self._drop_link()
                 with contextlib.suppress(Exception):  # its log line may fail too
-                    self._lost(f"internal error in the PLC driver: {err!r}", time.monotonic())
+                    self._change(Input.CRASHED, self._clock(),
+                                 f"internal error in the PLC driver: {err!r}")
                 with contextlib.suppress(Exception):
                     self._wait_backoff(self.cfg.reconnect_max)  # counts turns: no watchdog kill
 
@@ -307,9 +311,9 @@ class PlcClient:
     def _wait_backoff(self, seconds: float) -> None:
         """Wait before reconnecting: a lost PLC is a handled fault, so this counts as turns.
         The wait is on the closing event, so that close() does not wait it out."""
-        end = time.monotonic() + seconds
+        end = self._clock() + seconds
         while not self._closing.is_set():
-            left = end - time.monotonic()
+            left = end - self._clock()
             if left <= 0:
                 return
             self._closing.wait(min(left, BACKOFF_TICK))
@@ -318,14 +322,13 @@ class PlcClient:
     def _connect(self) -> None:
         self.polls += 1
         try:
-            self._link = open_link(self.cfg, self.where)
+            self._link = self._open_link(self.cfg, self.where)
         except OSError as err:
             raise _LinkError(f"cannot connect to {self.where}: {err}") from None
         log.debug("plc_connected", where=self.where)
         self._ack = 0
         self._written = None  # rewrite the whole block, clearing a stale ack
-        self._hb_value = None
-        self._hb_changed_at = None
+        self._change(Input.OPENED, self._clock())
 
     def _drop_link(self) -> None:
         link, self._link = self._link, None
@@ -334,11 +337,11 @@ class PlcClient:
                 link.close()
 
     def _poll_forever(self) -> None:
-        due = time.monotonic()
+        due = self._clock()
         while not self._closing.is_set():
             self._poll()
             due += self.cfg.poll_period
-            now = time.monotonic()
+            now = self._clock()
             if due < now:  # overran: keep the period, skip the missed slots
                 due = now
             # a plain sleep, short (one poll period): at 50 Hz threading.Event.wait costs a
@@ -346,27 +349,29 @@ class PlcClient:
             time.sleep(due - now)
 
     def _poll(self) -> None:
-        t0 = time.monotonic()
+        t0 = self._clock()  # the PLC sampled its registers after this
         command, safety_word, valve_code, heartbeat = self._read()
-        t = time.monotonic()
+        t = self._clock()
         self._valve_code = valve_code
-        self._safety = Safety.from_register(safety_word)
-        self._watch_heartbeat(heartbeat, t0)
+        safety = Safety.from_register(safety_word)
         bits = command & ALL_COMMANDS
         # Edges count only while healthy, against the previous poll. Healthy needs a heartbeat
-        # change, so two polls after (re)connect at least: a bit high at connect, or one that
-        # rose while the PLC was lost, has been seen and counts only after it was seen at 0.
+        # change after (re)connect or a loss, so two readings at least: a bit high at
+        # connect, or one that rose while the PLC was lost, has been seen and counts only
+        # after it was seen at 0.
         taken = 0
         with self._health_lock:
-            if self._healthy:
-                self._live_safety = self._safety  # before the event: the loop may read it
-                if self._safety != self._reported_safety:
-                    self._emit(SafetyChanged(self._safety, self._reported_safety, t))
-                    self._reported_safety = self._safety
+            health = self._step(Input.READ, t0, heartbeat=heartbeat)
+            if health.state is LinkState.HEALTHY:
+                if safety != self._shown_safety:
+                    previous, self._shown_safety = self._shown_safety, safety  # before the
+                    self._emit(SafetyChanged(safety, previous, t))  # event: the loop may read it
                 taken = bits & ~self._prev_cmd
                 for cmd in Command if taken else ():
                     if taken & cmd:
-                        self._emit(CommandEdge(cmd, valve_code, self._safety, t))
+                        self._emit(CommandEdge(cmd, valve_code, safety, t))
+        if health.event is not None:
+            self._after(health.event)
         for cmd in Command if taken else ():  # logged outside the lock: a log may block
             if taken & cmd:
                 self._ack |= int(cmd)
@@ -375,39 +380,8 @@ class PlcClient:
         self._ack &= bits  # the PLC dropped its bit: drop the ack (phase four)
         self._pc_heartbeat = (self._pc_heartbeat + 1) & 0xFFFF
         self._write()
-        self.round_trips.append(time.monotonic() - t0)
+        self.round_trips.append(self._clock() - t0)
         self.polls += 1
-
-    def _watch_heartbeat(self, value: int, t: float) -> None:
-        """`t`: when the request went out (the PLC sampled its registers after that)."""
-        if self._healthy and t > self._fresh_until and value != self._hb_value:
-            # the heartbeat moved while this thread was held up past its freshness (a
-            # heartbeat that did not move is the stale-heartbeat loss below)
-            self._lost(f"{self._heartbeat_name} not read for "
-                       f"{t - self._fresh_until + self.cfg.watchdog:.2f} s: the poll was "
-                       "held up", t)
-        if self._resync:  # a loss was declared: the change must be seen anew
-            self._resync = False
-            self._hb_value = self._hb_changed_at = None
-        if self._hb_value is not None and value != self._hb_value:
-            self._hb_changed_at = t
-            self._fresh_until = t + self.cfg.watchdog
-        self._hb_value = value
-        fresh = self._hb_changed_at is not None and t - self._hb_changed_at <= self.cfg.watchdog
-        if fresh and not self._healthy:
-            with self._health_lock:
-                if self._closing.is_set() or self._resync:
-                    return
-                self._live_safety = self._safety
-                self._healthy = True
-                self._reported = True
-                self._emit(PlcRestored(t))
-            self._backoff.reset()
-            log.info("plc_restored", where=self.where)
-        elif not fresh and self._healthy:
-            self._lost(f"{self._heartbeat_name} unchanged for more than {self.cfg.watchdog} s", t)
-        elif not fresh:
-            self._last_error = f"the {self._heartbeat_name} is not changing"
 
     def _read(self) -> list[int]:
         try:
@@ -430,41 +404,47 @@ class PlcClient:
             raise _LinkError(str(err)) from None
         self._written = wanted
 
-    def _live_link(self) -> ModbusLink:
+    def _live_link(self) -> PlcLink:
         if self._link is None:
             raise _LinkError(f"connection to {self.where} closed")
         return self._link
 
-    # -- health reporting (poll thread and health watch) ----------------------------------
+    # -- health changes (poll thread and health watch) ------------------------------------
 
     def _link_down(self, reason: str) -> None:
-        self._last_error = reason
-        if self._healthy:
-            self._lost(reason, time.monotonic())
-        else:
+        if self._change(Input.FAILED, self._clock(), reason) is None:
             log.debug("plc_link_down", reason=reason, where=self.where)
 
-    def _lost(self, reason: str, t: float,
-              only_if: Callable[[], bool] | None = None) -> None:
-        """PlcLost once per loss, whoever sees it first (poll thread or health watch);
-        `only_if` is checked under the lock. Emitted under the lock, so that events keep
-        the order of the changes they report."""
+    def _change(self, what: Input, now: float, reason: str = "") -> HealthEvent | None:
+        """One health change outside a poll; returns the event it emitted."""
         with self._health_lock:
-            if self._reported and not self._healthy:
-                return  # reported lost already
-            if only_if is not None and not only_if():
-                return
-            self._healthy = False
-            self._live_safety = SAFETY_NONE
-            self._reported = True
-            self._reported_safety = SAFETY_NONE
-            self._resync = True
-            self._emit(PlcLost(reason, t))
-        log.warning("plc_lost", reason=reason, where=self.where)
+            event = self._step(what, now, reason=reason).event
+        if event is not None:
+            self._after(event)
+        return event
+
+    def _step(self, what: Input, now: float, heartbeat: int = 0,
+              reason: str = "") -> LinkHealth:
+        """The one place the health changes; the lock is held. Its event is emitted under
+        the lock, so that events keep the order of the changes they report."""
+        health = plc_health.step(self._health, what, now, self._limits, heartbeat, reason)
+        self._health = health
+        if health.state is not LinkState.HEALTHY:
+            self._shown_safety = SAFETY_NONE  # the next PlcRestored is followed by the bits
+        if health.event is not None:
+            self._emit(health.event)
+        return health
+
+    def _after(self, event: HealthEvent) -> None:
+        """What follows a health event, outside the lock (a log may block)."""
+        if isinstance(event, PlcRestored):
+            self._backoff.reset()  # poll thread only: a PLC is restored by a reading
+            log.info("plc_restored", where=self.where)
+        else:
+            log.warning("plc_lost", reason=event.reason, where=self.where)
 
     def _emit(self, event: PlcEvent) -> None:
-        """Hand the event to the loop; nothing after a deliberate close."""
-        if self._loop is None or self._closing.is_set():
-            return
-        with contextlib.suppress(RuntimeError):  # the loop is already closed
-            self._loop.call_soon_threadsafe(self.events.put_nowait, event)
+        """Hand the event to the loop (the health gates it: nothing once CLOSED)."""
+        if self._loop is not None:
+            with contextlib.suppress(RuntimeError):  # the loop is already closed
+                self._loop.call_soon_threadsafe(self.events.put_nowait, event)
