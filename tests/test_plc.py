@@ -14,7 +14,8 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Callable
+from itertools import product
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -25,11 +26,13 @@ from cellctl import contract, runtime, states
 from cellctl.commands import sim as sim_command
 from cellctl.config import PlcConfig
 from cellctl.contract import SAFETY_NONE, Command, Safety, State, StatusBit
-from cellctl.io import plc_modbus
+from cellctl.io import modbus_link, plc_health, plc_modbus
+from cellctl.io.plc_health import HealthLimits, Input, LinkHealth, LinkState, step
 from cellctl.io.plc_modbus import (
     CommandEdge,
     PlcClient,
     PlcEvent,
+    PlcLink,
     PlcLost,
     PlcRestored,
     SafetyChanged,
@@ -64,8 +67,8 @@ async def sim() -> AsyncIterator[PlcSim]:
 
 
 @contextlib.asynccontextmanager
-async def running(cfg: PlcConfig) -> AsyncIterator[PlcClient]:
-    client = PlcClient(cfg)
+async def running(cfg: PlcConfig, **inject: Any) -> AsyncIterator[PlcClient]:
+    client = PlcClient(cfg, **inject)
     await client.start()
     try:
         yield client
@@ -456,26 +459,93 @@ async def test_polls_advance_while_reconnecting_with_a_long_backoff() -> None:
 # --- the poll thread: closing ----------------------------------------------------------------
 
 
-async def test_close_ends_the_poll_thread_at_once_and_nothing_follows(sim: PlcSim) -> None:
-    client = PlcClient(tcp_config(sim))
+class Meddler:
+    """Opens real links (modbus_link.open_link) and runs a test's hook before a request or
+    the close: a request that hangs, a poll held up, a close that raises (a bug) are what
+    the simulator cannot do. A hook that should run once clears itself."""
+
+    def __init__(self) -> None:
+        self.before_read: Callable[[], None] | None = None
+        self.before_write: Callable[[], None] | None = None
+        self.before_close: Callable[[], None] | None = None
+
+    def open(self, cfg: PlcConfig, where: str) -> PlcLink:
+        return _MeddledLink(modbus_link.open_link(cfg, where), self)
+
+
+class _MeddledLink:
+    def __init__(self, link: PlcLink, meddler: Meddler) -> None:
+        self._link, self._meddler = link, meddler
+
+    def read_holding_registers(self, address: int, count: int) -> list[int]:
+        if (hook := self._meddler.before_read) is not None:
+            hook()
+        return self._link.read_holding_registers(address, count)
+
+    def write_registers(self, address: int, values: list[int]) -> None:
+        if (hook := self._meddler.before_write) is not None:
+            hook()
+        self._link.write_registers(address, values)
+
+    def close(self) -> None:
+        self._link.close()
+        if (hook := self._meddler.before_close) is not None:
+            hook()
+
+
+def poll_threads() -> set[threading.Thread]:
+    """The live poll threads (docs/plc.md: the thread is named plc-poll)."""
+    return {t for t in threading.enumerate() if t.name == "plc-poll"}
+
+
+async def started(cfg: PlcConfig, **inject: Any) -> tuple[PlcClient, threading.Thread]:
+    """A client started and seen healthy, with the poll thread it started."""
+    before = poll_threads()
+    client = PlcClient(cfg, **inject)
     await client.start()
+    (thread,) = poll_threads() - before
     await expect(client, PlcRestored)
     await expect(client, SafetyChanged)
-    thread = client._thread
-    started = time.monotonic()
+    return client, thread
+
+
+
+async def test_close_ends_the_poll_thread_at_once_and_nothing_follows(sim: PlcSim) -> None:
+    client, thread = await started(tcp_config(sim))
+    started_at = time.monotonic()
     await client.close()
-    assert time.monotonic() - started < client.cfg.poll_period + client.cfg.request_timeout + 0.2
-    assert thread is not None and not thread.is_alive()
+    assert time.monotonic() - started_at < (
+        client.cfg.poll_period + client.cfg.request_timeout + 0.2)
+    assert not thread.is_alive()
     assert not client.connected and client.safety == SAFETY_NONE
+    assert client.link_state is LinkState.CLOSED
     heartbeat = sim.pc_heartbeat
     sim.set_command_bits(0)
     await asyncio.sleep(0.05)
     sim.set_command_bits(Command.START)
     await asyncio.sleep(0.2)
     assert sim.pc_heartbeat == heartbeat, "no poll after close"
-    client._emit(PlcRestored(time.monotonic()))  # what a late thread would try
-    await asyncio.sleep(0)
     assert client.events.empty()
+
+
+async def test_a_poll_thread_that_outlives_close_emits_nothing(sim: PlcSim) -> None:
+    """close() gives up on a poll that hangs; when that poll comes back with an edge and a
+    stale heartbeat, CLOSED lets nothing through."""
+    meddler = Meddler()
+    client, thread = await started(tcp_config(sim), open_link=meddler.open)
+    released = threading.Event()
+    meddler.before_read = released.wait
+    await asyncio.sleep(0.05)  # a read hangs now
+    await client.close()
+    assert thread.is_alive() and client.link_state is LinkState.CLOSED
+    sim.set_command_bits(Command.START)  # what the late read will see
+    meddler.before_read = None
+    released.set()
+    await asyncio.to_thread(thread.join, 2.0)
+    assert not thread.is_alive()
+    await asyncio.sleep(0.05)  # anything handed to the loop has arrived
+    assert client.events.empty()
+    assert sim.command_ack == 0
 
 
 async def test_close_does_not_wait_out_a_reconnect_backoff() -> None:
@@ -483,10 +553,11 @@ async def test_close_does_not_wait_out_a_reconnect_backoff() -> None:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]  # nothing listens here
     cfg = PlcConfig(port=port, **(FAST | {"reconnect_min": 5.0, "reconnect_max": 5.0}))
+    before = poll_threads()
     client = PlcClient(cfg)
     await client.start()
+    (thread,) = poll_threads() - before
     await expect(client, PlcLost)
-    thread = client._thread
     await asyncio.sleep(0.05)  # in the backoff now
     started = time.monotonic()
     await client.close()
@@ -498,54 +569,86 @@ async def test_close_does_not_wait_out_a_reconnect_backoff() -> None:
 
 
 async def test_a_stuck_poll_thread_reads_as_lost_at_once_and_is_reported(
-        sim: PlcSim, client: PlcClient) -> None:
+        sim: PlcSim) -> None:
+    meddler = Meddler()
+    client, _ = await started(tcp_config(sim), open_link=meddler.open)
     released = threading.Event()
-    real_poll = client._poll
-
-    def stuck() -> None:  # a request that does not return (a driver bug, tcdrain, ...)
-        released.wait()
-
-    client._poll = stuck  # type: ignore[method-assign]
+    # a request that does not return (a driver bug, tcdrain, ...)
+    meddler.before_read = released.wait
     try:
         stuck_since = time.monotonic()
         async with asyncio.timeout(client.cfg.watchdog + 0.5):
             while client.connected:  # the gate stops trusting the last reading ...
                 await asyncio.sleep(0.005)
         assert client.safety == SAFETY_NONE
+        assert client.link_state is LinkState.STALE  # ... before any loss is reported
         lost = await expect(client, PlcLost)  # ... and the loop reports it
         assert "the PLC poll made no progress" in lost.reason
-        assert lost.t - stuck_since < client.cfg.watchdog + 2 * client._max_poll_time
+        max_poll_time = HealthLimits.from_config(client.cfg).max_poll_time
+        assert lost.t - stuck_since < client.cfg.watchdog + 2 * max_poll_time
         sim.set_command_bits(Command.START)  # rises while the PLC is lost: must not count
-        client._poll = real_poll  # type: ignore[method-assign]
+        meddler.before_read = None
     finally:
         released.set()
-    await expect(client, PlcRestored)  # the thread goes on: the PLC is back
-    changed = await expect(client, SafetyChanged)
-    assert changed.safety == Safety(True, True, True) == client.safety
-    await held_bit_counts_only_after_low(sim, client, Command.START)
+    try:
+        await expect(client, PlcRestored)  # the thread goes on: the PLC is back
+        changed = await expect(client, SafetyChanged)
+        assert changed.safety == Safety(True, True, True) == client.safety
+        await held_bit_counts_only_after_low(sim, client, Command.START)
+    finally:
+        await client.close()
 
 
 async def test_a_poll_held_up_past_the_watchdog_is_a_loss_even_if_the_plc_is_fine(
-        sim: PlcSim, client: PlcClient) -> None:
+        sim: PlcSim) -> None:
     """Held up longer than the watchdog but not long enough for the health watch: the
     thread itself reports it, and what happened meanwhile counts as during a loss."""
-    real_poll = client._poll
-    held = threading.Event()
+    meddler = Meddler()
+    async with running(tcp_config(sim), open_link=meddler.open) as client:
+        await expect(client, PlcRestored)
+        await expect(client, SafetyChanged)
+        held = threading.Event()
 
-    def held_up() -> None:
-        held.set()
-        time.sleep(client.cfg.watchdog + 0.15)  # below watchdog + _max_poll_time
-        client._poll = real_poll  # type: ignore[method-assign]
-        real_poll()
+        def held_up() -> None:  # after a poll's read: the next one is late
+            meddler.before_write = None
+            held.set()
+            time.sleep(client.cfg.watchdog + 0.15)  # below watchdog + the max poll time
 
-    client._poll = held_up  # type: ignore[method-assign]
-    await asyncio.to_thread(held.wait, 2.0)
-    sim.set_command_bits(Command.START)  # while nobody reads the PLC
-    lost = await expect(client, PlcLost)
-    assert "the poll was held up" in lost.reason
-    await expect(client, PlcRestored)
-    await expect(client, SafetyChanged)
-    await held_bit_counts_only_after_low(sim, client, Command.START)
+        meddler.before_write = held_up
+        await asyncio.to_thread(held.wait, 2.0)
+        sim.set_command_bits(Command.START)  # while nobody reads the PLC
+        lost = await expect(client, PlcLost)
+        assert "the poll was held up" in lost.reason
+        await expect(client, PlcRestored)
+        await expect(client, SafetyChanged)
+        await held_bit_counts_only_after_low(sim, client, Command.START)
+
+
+async def test_the_gate_follows_the_injected_clock(sim: PlcSim) -> None:
+    """`connected`, `safety` and `link_state` judge the last reading by the driver's clock,
+    at the instant they are asked; the poll thread's next reading, by that clock, is past
+    the watchdog and reports the loss itself (held up or unchanged, as the heartbeat went)."""
+    skew = 0.0
+    meddler = Meddler()
+    client, _ = await started(tcp_config(sim), open_link=meddler.open,
+                              clock=lambda: time.monotonic() + skew)
+    released = threading.Event()
+    meddler.before_read = released.wait  # no reading changes the health meanwhile
+    try:
+        await asyncio.sleep(0.05)
+        assert client.link_state is LinkState.HEALTHY and client.connected
+        skew = client.cfg.watchdog + 0.01
+        assert client.link_state is LinkState.STALE
+        assert not client.connected and client.safety == SAFETY_NONE
+        meddler.before_read = None
+        released.set()
+        lost = await expect(client, PlcLost)
+        assert lost.reason.startswith("PLC heartbeat (register 3)"), lost.reason
+        await expect(client, PlcRestored)
+        assert client.link_state is LinkState.HEALTHY
+    finally:
+        released.set()
+        await client.close()
 
 
 async def test_a_name_lookup_that_hangs_is_bounded_and_named(
@@ -572,47 +675,188 @@ async def test_a_host_name_is_looked_up(sim: PlcSim) -> None:
         await expect(client, PlcRestored)
 
 
-def _break_once(client: PlcClient) -> list[str]:
-    """Make the next reconnect backoff raise (a bug outside a poll); return the calls."""
+def _break_once(meddler: Meddler) -> list[str]:
+    """Make the next link close raise (a bug outside a poll); return the calls."""
     calls: list[str] = []
-    real = client._wait_backoff
 
-    def broken_once(seconds: float) -> None:
-        if not calls:
-            calls.append("raised")
-            raise RuntimeError("a bug in the backoff")
-        real(seconds)
+    def broken_once() -> None:
+        meddler.before_close = None
+        calls.append("raised")
+        raise RuntimeError("a bug in the link's close")
 
-    client._wait_backoff = broken_once  # type: ignore[method-assign]
+    meddler.before_close = broken_once
     return calls
 
 
 async def test_a_failure_outside_a_poll_before_first_contact_is_a_lost_plc() -> None:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]  # nothing listens here
-    client = PlcClient(PlcConfig(port=port, **(FAST | {"watchdog": 2.0,
-                                                       "reconnect_max": 3.0})))
-    calls = _break_once(client)
+    sim = PlcSim(command_base=200)  # every read fails: the link is dropped, and closed
+    await sim.start()
+    meddler = Meddler()
+    calls = _break_once(meddler)
+    client = PlcClient(tcp_config(sim, watchdog=2.0, reconnect_max=3.0),
+                       open_link=meddler.open)
     await client.start()
     try:
         lost = await expect(client, PlcLost, timeout=1.0)  # before the 2 s watchdog
         assert lost.reason == (
-            "internal error in the PLC driver: RuntimeError('a bug in the backoff')")
+            "internal error in the PLC driver: RuntimeError(\"a bug in the link's close\")")
         assert calls == ["raised"]
         before = client.polls
         await asyncio.sleep(0.6)  # waiting reconnect_max (3 s) to go on counts as turns
         assert client.polls - before >= 2, "the systemd watchdog must stay fed"
     finally:
         await client.close()
+        await sim.stop()
 
 
-async def test_the_poll_thread_outlives_a_failure_and_the_plc_comes_back(
-        sim: PlcSim, client: PlcClient) -> None:
-    calls = _break_once(client)
-    thread = client._thread
-    await sim.stop()
-    await expect(client, PlcLost)  # the link drop; the failure after it adds no second one
-    await sim.start()
-    await expect(client, PlcRestored, timeout=5.0)
-    assert calls == ["raised"] and thread is not None and thread.is_alive()
+async def test_the_poll_thread_outlives_a_failure_and_the_plc_comes_back(sim: PlcSim) -> None:
+    meddler = Meddler()
+    client, thread = await started(tcp_config(sim), open_link=meddler.open)
+    try:
+        calls = _break_once(meddler)
+        await sim.stop()
+        await expect(client, PlcLost)  # the link drop; the failure after it adds no second one
+        await sim.start()
+        await expect(client, PlcRestored, timeout=5.0)
+        assert calls == ["raised"] and thread.is_alive()
+    finally:
+        await client.close()
+
+
+# --- the link-health machine, state by state (plc_health.step, pure) ---------------------
+
+S, In = LinkState, Input
+RESTORED = "PlcRestored"
+#: every state against every input, as docs/plc.md states it: (state, input, condition,
+#: the state after, what is emitted: PlcRestored, or a PlcLost with this in its reason).
+#: Written out here, not taken from the code: plc_health.cases() builds the inputs only.
+EXPECTED_TRANSITIONS = [
+    (S.CONNECTING, In.OPENED, "", S.CONNECTING, None),
+    (S.CONNECTING, In.READ, "heartbeat changed", S.HEALTHY, RESTORED),
+    (S.CONNECTING, In.READ, "heartbeat unchanged", S.CONNECTING, None),
+    (S.CONNECTING, In.FAILED, "", S.CONNECTING, None),
+    (S.CONNECTING, In.CRASHED, "", S.LOST, "<the failure>"),
+    (S.CONNECTING, In.WATCH, "before the deadline", S.CONNECTING, None),
+    (S.CONNECTING, In.WATCH, "past the deadline", S.LOST,
+     "no healthy PLC within the watchdog after start: <the last failure>"),
+    (S.CONNECTING, In.CLOSE, "", S.CLOSED, None),
+    (S.HEALTHY, In.OPENED, "", S.HEALTHY, None),
+    (S.HEALTHY, In.READ, "heartbeat changed", S.HEALTHY, None),
+    (S.HEALTHY, In.READ, "heartbeat unchanged", S.HEALTHY, None),
+    (S.HEALTHY, In.FAILED, "", S.LOST, "<the failure>"),
+    (S.HEALTHY, In.CRASHED, "", S.LOST, "<the failure>"),
+    (S.HEALTHY, In.WATCH, "", S.HEALTHY, None),
+    (S.HEALTHY, In.CLOSE, "", S.CLOSED, None),
+    (S.STALE, In.OPENED, "", S.STALE, None),
+    (S.STALE, In.READ, "heartbeat changed", S.LOST, "the poll was held up"),
+    (S.STALE, In.READ, "heartbeat unchanged", S.LOST, "unchanged for more than 0.5 s"),
+    (S.STALE, In.FAILED, "", S.LOST, "<the failure>"),
+    (S.STALE, In.CRASHED, "", S.LOST, "<the failure>"),
+    (S.STALE, In.WATCH, "a live poll may still see it", S.STALE, None),
+    (S.STALE, In.WATCH, "stale longer than a live poll takes", S.LOST,
+     "the PLC poll made no progress"),
+    (S.STALE, In.CLOSE, "", S.CLOSED, None),
+    (S.LOST, In.OPENED, "", S.LOST, None),
+    (S.LOST, In.READ, "", S.RESYNC, None),
+    (S.LOST, In.FAILED, "", S.LOST, None),
+    (S.LOST, In.CRASHED, "", S.LOST, None),
+    (S.LOST, In.WATCH, "", S.LOST, None),
+    (S.LOST, In.CLOSE, "", S.CLOSED, None),
+    (S.RESYNC, In.OPENED, "", S.LOST, None),
+    (S.RESYNC, In.READ, "heartbeat changed", S.HEALTHY, RESTORED),
+    (S.RESYNC, In.READ, "heartbeat unchanged", S.RESYNC, None),
+    (S.RESYNC, In.FAILED, "", S.LOST, None),
+    (S.RESYNC, In.CRASHED, "", S.LOST, None),
+    (S.RESYNC, In.WATCH, "", S.RESYNC, None),
+    (S.RESYNC, In.CLOSE, "", S.CLOSED, None),
+    *((S.CLOSED, what, "", S.CLOSED, None) for what in Input),
+]
+NOW = 100.0
+LIMITS = plc_health.DOC_LIMITS
+
+
+def test_every_state_against_every_input() -> None:
+    cases = list(plc_health.cases(LIMITS, NOW))
+    assert {(c.state, c.what) for c in cases} == set(product(LinkState, Input))
+    assert [(c.state, c.what, c.when) for c in cases] == [r[:3] for r in EXPECTED_TRANSITIONS]
+    for case, (*_, goes_to, emits) in zip(cases, EXPECTED_TRANSITIONS, strict=True):
+        assert case.health.at(NOW) is case.state
+        after = step(case.health, case.what, NOW, LIMITS, **case.kwargs)
+        assert after.at(NOW) is goes_to, case
+        if emits is None:
+            assert after.event is None, case
+        elif emits == RESTORED:
+            assert after.event == PlcRestored(NOW), case
+        else:
+            assert isinstance(after.event, PlcLost), case
+            assert after.event.t == NOW and emits in after.event.reason, case
+
+
+def _healthy(heartbeat: int = 7, deadline: float = NOW + 0.2) -> LinkHealth:
+    return LinkHealth(LinkState.HEALTHY, heartbeat, deadline)
+
+
+def test_a_heartbeat_change_is_fresh_for_the_watchdog_from_when_its_request_went_out() -> None:
+    after = step(_healthy(), Input.READ, NOW, LIMITS, heartbeat=8)
+    assert (after.state, after.heartbeat, after.deadline) == (LinkState.HEALTHY, 8, NOW + 0.5)
+    assert after.at(NOW + 0.5) is LinkState.HEALTHY and after.at(NOW + 0.51) is LinkState.STALE
+    restored = step(LinkHealth(LinkState.RESYNC, 3), Input.READ, NOW, LIMITS, heartbeat=4)
+    assert restored.deadline == NOW + 0.5 and restored.event == PlcRestored(NOW)
+
+
+def test_a_steady_heartbeat_builds_nothing() -> None:
+    """The poll thread calls `step` 50 times a second: between two heartbeat changes it
+    hands back the very health it was given (no allocation)."""
+    health = _healthy()
+    assert step(health, Input.READ, NOW, LIMITS, heartbeat=7) is health
+    assert step(health, Input.WATCH, NOW, LIMITS) is health
+    resync = LinkHealth(LinkState.RESYNC, 7)
+    assert step(resync, Input.READ, NOW, LIMITS, heartbeat=7) is resync
+    waiting = step(plc_health.starting(NOW, LIMITS), Input.READ, NOW, LIMITS, heartbeat=7)
+    assert step(waiting, Input.READ, NOW, LIMITS, heartbeat=7) is waiting
+
+
+def test_after_any_loss_the_heartbeat_must_be_seen_changing_anew() -> None:
+    """A reading in flight when the watch declares a loss, or the reading that reports it,
+    is no proof of life: PlcRestored needs a change between two readings after the loss."""
+    lost = step(_healthy(7, NOW - 1.0), Input.WATCH, NOW, LIMITS)  # the watch: no progress
+    assert lost.state is LinkState.LOST and lost.heartbeat is None
+    in_flight = step(lost, Input.READ, NOW, LIMITS, heartbeat=9)  # 9 != 7: not a change
+    assert (in_flight.state, in_flight.heartbeat, in_flight.event) == (LinkState.RESYNC, 9, None)
+    assert step(in_flight, Input.READ, NOW, LIMITS, heartbeat=10).state is LinkState.HEALTHY
+
+    held_up = step(_healthy(7, NOW - 0.1), Input.READ, NOW, LIMITS, heartbeat=8)
+    assert held_up.state is LinkState.LOST and isinstance(held_up.event, PlcLost)
+    assert "not read for 0.60 s: the poll was held up" in held_up.event.reason
+    baseline = step(held_up, Input.READ, NOW + 0.02, LIMITS, heartbeat=9)
+    assert baseline.state is LinkState.RESYNC
+    reopened = step(baseline, Input.OPENED, NOW, LIMITS)  # a new link: its own baseline
+    assert reopened.state is LinkState.LOST and reopened.heartbeat is None
+
+
+def test_the_first_contact_loss_names_the_last_failure() -> None:
+    health = plc_health.starting(NOW, LIMITS)
+    assert health.deadline == NOW + 0.5
+    failed = step(health, Input.FAILED, NOW + 0.1, LIMITS, reason="connection refused")
+    read = step(failed, Input.READ, NOW + 0.2, LIMITS, heartbeat=1)
+    for before, why in ((health, "no connection attempt yet"), (failed, "connection refused"),
+                        (read, "the PLC heartbeat (register 3) is not changing")):
+        lost = step(before, Input.WATCH, NOW + 0.5, LIMITS).event
+        assert lost == PlcLost(f"no healthy PLC within the watchdog after start: {why}",
+                               NOW + 0.5)
+
+
+def test_the_health_watch_looks_again_when_a_live_poll_would_have_reported() -> None:
+    assert plc_health.watch_delay(plc_health.starting(NOW, LIMITS), NOW, LIMITS) == 0.5
+    assert plc_health.watch_delay(_healthy(7, NOW + 0.3), NOW, LIMITS) == pytest.approx(
+        0.3 + LIMITS.max_poll_time)
+    assert plc_health.watch_delay(LinkHealth(LinkState.RESYNC, 1), NOW, LIMITS) == 0.25
+    assert plc_health.watch_delay(LinkHealth(LinkState.CLOSED), NOW, LIMITS) is None
+
+
+def test_doc_transition_table_is_generated_from_step() -> None:
+    text = (Path(__file__).parents[1] / "docs" / "plc.md").read_text(encoding="utf-8")
+    match = re.search(r"<!-- link-states:begin -->\n(.*?)<!-- link-states:end -->", text, re.S)
+    assert match, "docs/plc.md has no link-states block"
+    assert match.group(1) == plc_health.table(), (
+        "regenerate with: python -m cellctl.io.plc_health")
