@@ -104,8 +104,8 @@ class LinkHealth(NamedTuple):
 
     def at(self, now: float) -> LinkState:
         """The state as the clock sees it: HEALTHY is STALE past its deadline."""
-        if self.state is LinkState.HEALTHY and now > self.deadline:
-            return LinkState.STALE
+        if self.state is _HEALTHY and now > self.deadline:
+            return _STALE
         return self.state
 
 
@@ -115,51 +115,58 @@ def starting(now: float, limits: HealthLimits) -> LinkHealth:
                       reason="no connection attempt yet")
 
 
-_CLOSED = LinkHealth(LinkState.CLOSED)
-_LOST = LinkHealth(LinkState.LOST)
+# The members as module names: in Python 3.11 an Enum class attribute costs three times a
+# global lookup, and `step` runs at every poll (50 a second, all shift).
+_CONNECTING, _HEALTHY, _STALE = LinkState.CONNECTING, LinkState.HEALTHY, LinkState.STALE
+_LOST, _RESYNC, _CLOSED = LinkState.LOST, LinkState.RESYNC, LinkState.CLOSED
+_OPENED, _READ, _CRASHED = Input.OPENED, Input.READ, Input.CRASHED
+_WATCH, _CLOSE = Input.WATCH, Input.CLOSE
+_CLOSED_HEALTH = LinkHealth(_CLOSED)
+_LOST_HEALTH = LinkHealth(_LOST)
 
 
 def step(health: LinkHealth, what: Input, now: float, limits: HealthLimits,
          heartbeat: int = 0, reason: str = "") -> LinkHealth:
     """The health after `what` happened at `now` (READ: `now` is when its request went out,
     the PLC sampled its registers after that). Never raises; CLOSED stays CLOSED."""
-    state = health.at(now)
-    if state is LinkState.CLOSED or what is Input.CLOSE:
-        return _CLOSED
-    if what is Input.READ:
+    state = health.state
+    if state is _HEALTHY and now > health.deadline:
+        state = _STALE
+    if what is _READ and state is not _CLOSED:
         return _read(health, state, heartbeat, now, limits)
-    if what is Input.OPENED:
-        if state is LinkState.RESYNC or state is LinkState.LOST:
-            return _LOST
+    if state is _CLOSED or what is _CLOSE:
+        return _CLOSED_HEALTH
+    if what is _OPENED:
+        if state is _RESYNC or state is _LOST:
+            return _LOST_HEALTH
         return health._replace(heartbeat=None, event=None)
-    if what is Input.WATCH:
-        if state is LinkState.CONNECTING and now >= health.deadline:
+    if what is _WATCH:
+        if state is _CONNECTING and now >= health.deadline:
             return _lost(f"no healthy PLC within the watchdog after start: {health.reason}", now)
-        if ((state is LinkState.HEALTHY or state is LinkState.STALE)
-                and now > health.deadline + limits.max_poll_time):
+        if (state is _HEALTHY or state is _STALE) and now > health.deadline + limits.max_poll_time:
             return _lost(f"the PLC poll made no progress: {limits.heartbeat_name} not read for "
                          f"{now - health.deadline + limits.watchdog:.2f} s", now)
         return _quiet(health)
     # FAILED or CRASHED: the link is gone
-    if state is LinkState.HEALTHY or state is LinkState.STALE:
+    if state is _HEALTHY or state is _STALE:
         return _lost(reason, now)
-    if state is LinkState.CONNECTING:
-        if what is Input.CRASHED:
+    if state is _CONNECTING:
+        if what is _CRASHED:
             return _lost(reason, now)
-        return LinkHealth(LinkState.CONNECTING, deadline=health.deadline, reason=reason)
-    return _LOST  # reported lost already: no second PlcLost
+        return LinkHealth(_CONNECTING, deadline=health.deadline, reason=reason)
+    return _LOST_HEALTH  # reported lost already: no second PlcLost
 
 
 def _read(health: LinkHealth, state: LinkState, heartbeat: int, now: float,
           limits: HealthLimits) -> LinkHealth:
     changed = health.heartbeat is not None and heartbeat != health.heartbeat
-    if state is LinkState.HEALTHY:
+    if state is _HEALTHY:
         if changed:
-            return LinkHealth(LinkState.HEALTHY, heartbeat, now + limits.watchdog)
+            return LinkHealth(_HEALTHY, heartbeat, now + limits.watchdog)
         if health.heartbeat is None or health.event is not None:
-            return LinkHealth(LinkState.HEALTHY, heartbeat, health.deadline)
+            return LinkHealth(_HEALTHY, heartbeat, health.deadline)
         return health  # the steady state between two heartbeat changes: nothing built
-    if state is LinkState.STALE:
+    if state is _STALE:
         if changed:  # it moved while this thread was held up past its freshness
             return _lost(f"{limits.heartbeat_name} not read for "
                          f"{now - health.deadline + limits.watchdog:.2f} s: the poll was "
@@ -167,20 +174,19 @@ def _read(health: LinkHealth, state: LinkState, heartbeat: int, now: float,
         return _lost(f"{limits.heartbeat_name} unchanged for more than {limits.watchdog} s",
                      now)
     if changed:  # CONNECTING or RESYNC
-        return LinkHealth(LinkState.HEALTHY, heartbeat, now + limits.watchdog,
-                          event=PlcRestored(now))
-    if state is LinkState.CONNECTING:
+        return LinkHealth(_HEALTHY, heartbeat, now + limits.watchdog, event=PlcRestored(now))
+    if state is _CONNECTING:
         if (heartbeat == health.heartbeat and health.reason is limits.not_changing
                 and health.event is None):
             return health
-        return LinkHealth(LinkState.CONNECTING, heartbeat, health.deadline, limits.not_changing)
-    if state is LinkState.RESYNC and heartbeat == health.heartbeat and health.event is None:
+        return LinkHealth(_CONNECTING, heartbeat, health.deadline, limits.not_changing)
+    if state is _RESYNC and heartbeat == health.heartbeat and health.event is None:
         return health
-    return LinkHealth(LinkState.RESYNC, heartbeat)  # LOST: this reading is the new baseline
+    return LinkHealth(_RESYNC, heartbeat)  # LOST: this reading is the new baseline
 
 
 def _lost(reason: str, now: float) -> LinkHealth:
-    return LinkHealth(LinkState.LOST, event=PlcLost(reason, now))
+    return LinkHealth(_LOST, event=PlcLost(reason, now))
 
 
 def _quiet(health: LinkHealth) -> LinkHealth:

@@ -52,6 +52,9 @@ from cellctl.transform import Oat
 
 log = structlog.get_logger()
 
+# the two members the poll uses, as module names (cheaper than Enum class attributes in
+# Python 3.11; plc_health does the same)
+_READ, _HEALTHY = Input.READ, LinkState.HEALTHY
 #: while waiting out a reconnect backoff, the poll loop counts a turn this often (s)
 BACKOFF_TICK = 0.25
 
@@ -361,8 +364,8 @@ class PlcClient:
         # after it was seen at 0.
         taken = 0
         with self._health_lock:
-            health = self._step(Input.READ, t0, heartbeat=heartbeat)
-            if health.state is LinkState.HEALTHY:
+            health = self._step(_READ, t0, heartbeat=heartbeat)
+            if health.state is _HEALTHY:
                 if safety != self._shown_safety:
                     previous, self._shown_safety = self._shown_safety, safety  # before the
                     self._emit(SafetyChanged(safety, previous, t))  # event: the loop may read it
@@ -429,7 +432,7 @@ class PlcClient:
         the lock, so that events keep the order of the changes they report."""
         health = plc_health.step(self._health, what, now, self._limits, heartbeat, reason)
         self._health = health
-        if health.state is not LinkState.HEALTHY:
+        if health.state is not _HEALTHY:
             self._shown_safety = SAFETY_NONE  # the next PlcRestored is followed by the bits
         if health.event is not None:
             self._emit(health.event)
