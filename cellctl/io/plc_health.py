@@ -129,9 +129,7 @@ def step(health: LinkHealth, what: Input, now: float, limits: HealthLimits,
          heartbeat: int = 0, reason: str = "") -> LinkHealth:
     """The health after `what` happened at `now` (READ: `now` is when its request went out,
     the PLC sampled its registers after that). Never raises; CLOSED stays CLOSED."""
-    state = health.state
-    if state is _HEALTHY and now > health.deadline:
-        state = _STALE
+    state = health.at(now)
     if what is _READ and state is not _CLOSED:
         return _read(health, state, heartbeat, now, limits)
     if state is _CLOSED or what is _CLOSE:
@@ -208,7 +206,7 @@ def watch_delay(health: LinkHealth, now: float, limits: HealthLimits) -> float |
 
 # --- documentation, generated from `step` ----------------------------------------------------
 
-#: the timings of the documented table: the defaults (watchdog 0.5 s, max poll time 0.9 s)
+#: the timings of the documented table: the defaults (watchdog 0.5 s, max poll time 0.92 s)
 DOC_LIMITS = HealthLimits.from_config(PlcConfig())
 _NOW = 100.0
 
