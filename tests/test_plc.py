@@ -419,10 +419,14 @@ def test_contract_values_are_the_wire_contracts() -> None:
 CONTRACT_NAMES = re.compile(r"REG_\w+|\w+_BLOCK_SIZE|MOTION_SCALE|ALL_COMMANDS|SAFETY_\w+")
 
 
-@pytest.mark.parametrize("module", [states, plc_modbus, sim_plc, runtime])
-def test_register_values_are_defined_only_in_the_contract_module(module: Any) -> None:
+RUNTIME_FILES = sorted(Path(runtime.__file__).parent.glob("*.py"))
+
+
+@pytest.mark.parametrize("source", [Path(m.__file__) for m in (states, plc_modbus, sim_plc)]
+                         + RUNTIME_FILES, ids=lambda p: p.stem)
+def test_register_values_are_defined_only_in_the_contract_module(source: Path) -> None:
     """No second enum of register values, safety type or register offset anywhere else."""
-    tree = ast.parse(Path(module.__file__).read_text(encoding="utf-8"))
+    tree = ast.parse(source.read_text(encoding="utf-8"))
     own_enums = [node.name for node in tree.body if isinstance(node, ast.ClassDef) and any(
         ast.unparse(b) in ("IntEnum", "IntFlag", "NamedTuple") for b in node.bases)]
     assert own_enums == []
