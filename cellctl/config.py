@@ -641,6 +641,61 @@ def load_config(path: str | Path, log_warnings: bool = True) -> CellConfig:
     return config
 
 
+# --- reloading the recipe table (SIGHUP) ------------------------------------------------
+
+
+@dataclass(frozen=True)
+class RecipeReload:
+    """A recipe table re-read from the file the running config came from, validated whole.
+
+    `config` is the running config with the new table and every other key as it runs;
+    `restart_keys` are the keys the file changed that only a restart applies; `warnings`
+    the layout warnings (`layout_warnings`) that the new table adds.
+    """
+
+    config: CellConfig
+    restart_keys: list[str]
+    warnings: list[str]
+
+
+def reload_recipes(running: CellConfig) -> RecipeReload:
+    """Read the running config's file again, as `load_config` reads it at start-up (the
+    TOML `[[recipes]]` or the CSV named by `recipes_csv`), and keep only its recipe table.
+
+    Raises ConfigError, naming file, key and line as `check-config` does, when the file
+    would not start the cell, when the table does not pass the running config's cross
+    checks, or when it holds no recipe (no cycle could run: most likely a bad export).
+    """
+    src = running.source
+    if src is None:
+        raise ConfigError("<config>", ["the running config was built in code: no file to reload"])
+    new = load_config(src.path, log_warnings=False)
+    new_src = new.source
+    assert new_src is not None
+    if not new.recipes:
+        raise ConfigError(new_src.recipes_path or new_src.path, [
+            "recipes: the new table has no recipe, so no cycle could run"])
+    try:
+        merged = CellConfig.model_validate(
+            {**running.model_dump(exclude={"recipes"}), "recipes": new.recipes})
+    except ValidationError as err:
+        problems = [f"{p} (checked against the running config)" for p in _format_errors(err)]
+        raise ConfigError(new_src.recipes_path or new_src.path, problems) from None
+    merged._source = ConfigSource(src.path, src.text, new_src.recipes_path, new_src.recipes_text)
+    known = set(layout_warnings(running))
+    return RecipeReload(merged, restart_keys(running, new),
+                        [w for w in layout_warnings(merged) if w not in known])
+
+
+def restart_keys(running: CellConfig, new: CellConfig) -> list[str]:
+    """The keys outside the recipe table whose values differ, as `section.key` (the T-rod
+    as `calibration.rod`), in the file's order: what a reload leaves for a restart."""
+    old = running.model_dump(mode="json", exclude={"recipes"})
+    now = new.model_dump(mode="json", exclude={"recipes"})
+    return [f"{section}.{key}" for section, values in old.items()
+            for key, value in values.items() if now[section][key] != value]
+
+
 def example_config_path() -> Path:
     """examples/cell.toml of the source tree (the package is installed editable)."""
     path = Path(__file__).resolve().parent.parent / "examples" / "cell.toml"

@@ -12,6 +12,7 @@ from __future__ import annotations
 import asyncio
 import os
 import socket
+import time
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -50,12 +51,19 @@ class Notifier:
         return self._sock is not None
 
     def ready(self, status: str | None = None) -> bool:
-        """Start-up finished (drivers up): systemd now considers the unit active."""
+        """Start-up (drivers up) or a reload finished: systemd considers the unit active."""
         return self._send({"READY": "1", "STATUS": status})
 
     def stopping(self, status: str | None = None) -> bool:
         """Shutdown has begun (on SIGTERM), so systemd shows `deactivating`."""
         return self._send({"STOPPING": "1", "STATUS": status})
+
+    def reloading(self, status: str | None = None) -> bool:
+        """A reload has begun (SIGHUP); `ready()` says it is done. MONOTONIC_USEC is
+        CLOCK_MONOTONIC in us, as sd_notify(3) asks: systemd >= 253 (`Type=notify-reload`)
+        matches the reload to its signal by it, older ones ignore it."""
+        usec = time.clock_gettime_ns(time.CLOCK_MONOTONIC) // 1000
+        return self._send({"RELOADING": "1", "MONOTONIC_USEC": str(usec), "STATUS": status})
 
     def status(self, text: str) -> bool:
         """Free-form one-line status shown by `systemctl status cellctl`."""

@@ -25,6 +25,7 @@ ROBOT_LINES = "/robot/lines"
 ROBOT_MOTION = "/robot/motion"
 FAULT = "/cell/fault"
 CYCLE = "/cell/cycle"
+RECIPES = "/cell/recipes"
 LOG = "/log"
 TF = "/tf"
 MARKERS = "/markers"
@@ -246,6 +247,17 @@ TOPICS: tuple[Topic, ...] = (
             "motion": {"oneOf": [_OAT, {"type": "null"}]},
         },
         required=("cycle_id", "result"))),
+    Topic(RECIPES, "cellctl.RecipeTable", _obj(
+        {
+            "cycle_id": _CYCLE_ID,
+            "recipes_sha256": _STRING,
+            "previous_sha256": _STRING,
+            "source": {"type": ["string", "null"],
+                       "description": "the CSV file, or null: the TOML's [[recipes]]"},
+            "recipes_json": {"type": "string",
+                             "description": "CellConfig.recipes_json(), hashed by recipes_sha256"},
+        },
+        required=("cycle_id", "recipes_sha256", "previous_sha256", "source", "recipes_json"))),
     Topic(LOG, "foxglove.Log", LOG_SCHEMA),
     Topic(TF, "foxglove.FrameTransforms", FRAME_TRANSFORMS),
     Topic(MARKERS, "foxglove.SceneUpdate", SCENE_UPDATE),

@@ -322,6 +322,14 @@ class Recorder:
         self._put(schemas.CALIBRATION, {"cycle_id": None, "event": "active",
                                         "calibration": calibration, "error": None}, t_ns)
 
+    def set_recipes(self, recipes_json: str, recipes_sha256: str, previous_sha256: str,
+                    source: str | None, *, t_ns: int | None = None) -> None:
+        """A reloaded recipe table is in force: recorded now and in the metadata of the next
+        file (`recipes_json` is CellConfig.recipes_json(), whose sha256 is recipes_sha256)."""
+        self._put(schemas.RECIPES, {"cycle_id": None, "recipes_sha256": recipes_sha256,
+                                    "previous_sha256": previous_sha256, "source": source,
+                                    "recipes_json": recipes_json}, t_ns)
+
     def transition(self, cycle_id: str | None, source: str, dest: str, trigger: str, *,
                    t_ns: int | None = None) -> None:
         self._put(schemas.TRANSITION, {"cycle_id": cycle_id, "source": source, "dest": dest,
@@ -455,6 +463,10 @@ class Recorder:
             return
         if topic == schemas.CALIBRATION and payload["event"] == "active":
             self._metadata = _with_calibration(self._metadata, payload["calibration"])
+        if topic == schemas.RECIPES:
+            self._metadata = dataclasses.replace(self._metadata,
+                                                 recipes_json=payload["recipes_json"],
+                                                 recipes_sha256=payload["recipes_sha256"])
         yield topic, encode(payload)
         if topic == schemas.MOCAP:
             window = payload["window"]

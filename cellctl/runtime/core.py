@@ -18,6 +18,7 @@ import asyncio
 import contextlib
 from collections import deque
 from collections.abc import Callable, Coroutine
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
@@ -26,7 +27,7 @@ from transitions import MachineError
 
 from cellctl import states
 from cellctl.calibration_store import CALIBRATION_FILE, load_calibration
-from cellctl.config import CellConfig
+from cellctl.config import CellConfig, ConfigError, reload_recipes
 from cellctl.contract import SAFETY_NONE, Command, Safety, State
 from cellctl.faults import CellFault, FaultCode
 from cellctl.io.mocap import MocapSource, open_source
@@ -130,6 +131,18 @@ class ActivityRunner:
         self._feed(result)
 
 
+@dataclass(frozen=True)
+class RecipeReloadResult:
+    """What a reload did: `applied` (in force now), `held` (in force when the run in
+    progress ends), `unchanged` (the table in use), `refused` (`problems`; the table in use
+    stays). `recipes_sha256` is the table read, or when refused the one kept."""
+
+    outcome: Literal["applied", "held", "unchanged", "refused"]
+    recipes_sha256: str
+    problems: tuple[str, ...] = ()
+    restart_keys: tuple[str, ...] = ()
+
+
 class CellRuntime:
     """The running cell. `await start()`, then it runs by itself until `await close()`."""
 
@@ -168,6 +181,8 @@ class CellRuntime:
         self._inbox: deque[states.Input] = deque()
         self._feeding = False
         self._closing = False
+        #: a reloaded recipe table waiting for the run in progress to end
+        self._held_recipes: CellConfig | None = None
 
     def _load_calibration(self, path: Path) -> Calibration | None:
         calibration, why = load_calibration(path, self.cfg)
@@ -284,6 +299,7 @@ class CellRuntime:
             self.journal.settle()
         except Exception as err:
             self._effect_failed("closing the run", err)
+        self._put_held_recipes_in_force()
         self._mirror()
 
     def _effect_failed(self, what: str, err: Exception) -> None:
@@ -354,6 +370,52 @@ class CellRuntime:
         if self.on_status is not None:
             self.on_status(block)
         self.journal.plc_out(block)
+
+    # --- recipe reload: a new table between runs, never inside one ---------------------------
+
+    async def reload_recipes(self) -> RecipeReloadResult:
+        """Read the recipe table again from the config file (SIGHUP) and put it in force
+        between runs: at once when none is open, else when the run in progress ends (a
+        cycle keeps the recipe it started with). A table that does not validate is refused
+        whole and the one in use stays; other keys that changed are named, not applied."""
+        running = self.cfg
+        try:
+            reload = await asyncio.to_thread(reload_recipes, running)
+        except ConfigError as err:
+            log.error("recipes_reload_refused", path=err.path, problems=err.problems,
+                      kept_sha256=running.recipes_sha256)
+            return RecipeReloadResult("refused", running.recipes_sha256, tuple(err.problems))
+        path = str(running.source.path) if running.source else None
+        if reload.restart_keys:
+            log.warning("config_restart_needed", path=path, keys=reload.restart_keys,
+                        why="a reload applies only the recipe table")
+        for warning in reload.warnings:
+            log.warning("config_warning", path=path, warning=warning)
+        new = reload.config
+        keys = tuple(reload.restart_keys)
+        if new.recipes_sha256 == self.cfg.recipes_sha256:
+            self._held_recipes = None  # a held table reverted before it was applied
+            log.info("recipes_unchanged", recipes_sha256=new.recipes_sha256)
+            return RecipeReloadResult("unchanged", new.recipes_sha256, restart_keys=keys)
+        self._held_recipes = new
+        self._put_held_recipes_in_force()
+        if self._held_recipes is not None:
+            log.info("recipes_held", recipes_sha256=new.recipes_sha256,
+                     why="in force when the run in progress ends")
+            return RecipeReloadResult("held", new.recipes_sha256, restart_keys=keys)
+        return RecipeReloadResult("applied", new.recipes_sha256, restart_keys=keys)
+
+    def _put_held_recipes_in_force(self) -> None:
+        """Swap the held table in for what the machine (START's check) and the activities
+        (measure's recipe) read, only while no run is open."""
+        new = self._held_recipes
+        if new is None or self.journal.run is not None:
+            return
+        self._held_recipes = None
+        previous = self.cfg.recipes_sha256
+        self.cfg = self.activities.cfg = new
+        self.machine.recipes = frozenset(new.recipes)
+        self.journal.recipes_in_force(new, previous)
 
     # --- views for the CLI, the demo and the tests ------------------------------------------
 

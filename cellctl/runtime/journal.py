@@ -22,6 +22,7 @@ from typing import Any, Literal
 
 import structlog
 
+from cellctl.config import CellConfig
 from cellctl.contract import State
 from cellctl.faults import FaultCode
 from cellctl.io.mocap import MarkerFrame
@@ -309,6 +310,15 @@ class CycleJournal:
 
     def calibration_result(self, result: dict[str, Any] | None, error: str | None) -> None:
         self.recorder.calibration_result(self.run_id, result, error)
+
+    def recipes_in_force(self, cfg: CellConfig, previous_sha256: str) -> None:
+        """A reloaded recipe table is in force (between runs): logged, recorded on
+        /cell/recipes, and in the metadata of the next recording file."""
+        source = cfg.source
+        csv = None if source is None or source.recipes_path is None else str(source.recipes_path)
+        log.info("recipes_applied", recipes_sha256=cfg.recipes_sha256,
+                 previous_sha256=previous_sha256, codes=sorted(cfg.recipes), source=csv)
+        self.recorder.set_recipes(cfg.recipes_json(), cfg.recipes_sha256, previous_sha256, csv)
 
     def set_calibration(self, calibration: dict[str, Any]) -> None:
         """The calibration now in use (the recording's metadata follows it)."""
