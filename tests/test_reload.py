@@ -242,6 +242,14 @@ async def test_a_reload_during_a_cycle_keeps_its_recipe_and_applies_after_it(
         assert rt.cfg.recipes_sha256 == before and NEW not in rt.machine.recipes
         recipe = rt.activities.cfg.recipe(RECIPE)
         assert recipe is not None and recipe.height == 150.0
+        # the file put back before the cycle ends: nothing is held any more; changed again
+        changed = cell.config.read_text(encoding="utf-8")
+        cell.config.write_text(changed.replace(NEW_RECIPE, "").replace(
+            "height = 170.0", "height = 150.0"), encoding="utf-8")
+        assert (await rt.reload_recipes()).outcome == "unchanged"
+        assert rt._held_recipes is None
+        cell.config.write_text(changed, encoding="utf-8")
+        assert (await rt.reload_recipes()) == result
         await plc.command(Command.WELD_DONE)
         await cell.op.until(lambda b: b.state == State.Calibrated and b.cycle_count == 1, "home")
         # the cycle is over: the table is in force
