@@ -20,8 +20,7 @@ import structlog
 from cellctl.commands import load_config_or_explain
 from cellctl.io.plc_modbus import StatusBlock
 from cellctl.logs import configure_logging
-from cellctl.runtime import CellRuntime
-from cellctl.runtime.core import RecipeReloadResult
+from cellctl.runtime import CellRuntime, RecipeReloadResult
 from cellctl.states import State
 from cellctl.systemd import Notifier, WatchdogFeeder, service_paths, watchdog_interval
 

@@ -8,7 +8,7 @@ robot link). They import each other only in that direction: core -> activities -
 supervisor and journal import no other part of the runtime. See docs/dev/architecture.md.
 """
 
-from cellctl.runtime.core import CellRuntime
+from cellctl.runtime.core import CellRuntime, RecipeReloadResult
 from cellctl.runtime.journal import stamp
 
-__all__ = ["CellRuntime", "stamp"]
+__all__ = ["CellRuntime", "RecipeReloadResult", "stamp"]
