@@ -320,6 +320,38 @@ class RecordingConfig(_Model):
         return self
 
 
+#: a TCP port a listener binds (0: let the system pick one, for tests)
+ListenPort = Annotated[int, Field(ge=0, le=65535)]
+
+
+class LiveConfig(_Model):
+    """The live Foxglove WebSocket view (cellctl.live): off unless enabled; loopback by
+    default, another address is an explicit choice that is logged at start-up."""
+
+    enabled: bool = False
+    host: str = "127.0.0.1"
+    port: ListenPort = 8765
+    #: connections beyond this are refused (HTTP 503) before the WebSocket handshake
+    max_clients: Annotated[int, Field(ge=1, le=64)] = 4
+    #: messages waiting for the sender thread; beyond it the oldest are dropped and counted
+    queue_size: Annotated[int, Field(ge=16)] = 2048
+    #: messages buffered per client by the server; a slow client loses the oldest
+    client_backlog: Annotated[int, Field(ge=16)] = 256
+    #: marker frames passed on per second at most, and only while a client subscribes
+    markers_hz: Annotated[float, Field(gt=0, le=100)] = 10.0
+
+
+class MetricsConfig(_Model):
+    """The Prometheus endpoint (cellctl.metrics): off unless enabled; loopback by default."""
+
+    enabled: bool = False
+    host: str = "127.0.0.1"
+    port: ListenPort = 9108
+    #: scrapes served at once; further connections wait in a backlog of the same size,
+    #: beyond it they are refused, so a flood costs bounded threads
+    max_connections: Annotated[int, Field(ge=1, le=16)] = 2
+
+
 class CellInfo(_Model):
     name: str = "cell"
     #: relative paths are relative to the config file's directory
@@ -355,6 +387,8 @@ class CellConfig(_Model):
     tool: ToolConfig = ToolConfig()
     limits: Limits = Limits()
     recording: RecordingConfig = RecordingConfig()
+    live: LiveConfig = LiveConfig()
+    metrics: MetricsConfig = MetricsConfig()
     recipes: dict[int, Recipe] = Field(default_factory=dict)
     _source: ConfigSource | None = PrivateAttr(None)
 
