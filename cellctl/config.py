@@ -350,6 +350,9 @@ class MetricsConfig(_Model):
     #: scrapes served at once; further connections wait in a backlog of the same size,
     #: beyond it they are refused, so a flood costs bounded threads
     max_connections: Annotated[int, Field(ge=1, le=16)] = 2
+    #: connections taken per second at most; a flood beyond it waits in (then is refused
+    #: by) the kernel's backlog instead of taking the interpreter from the PLC poll
+    max_requests_per_second: Annotated[float, Field(gt=0, le=1000)] = 20.0
 
 
 class CellInfo(_Model):

@@ -10,9 +10,10 @@ Two kinds of figures, each fed the cheapest way:
 
 The server is small and bounded: `max_connections` threads, each accepting from one
 listening socket with a backlog of the same size, one request per connection and a
-short socket timeout; the page is rendered at most once a second whatever the request
-rate. A flood of scrapes therefore costs a bounded, small share of the interpreter that
-the PLC poll thread shares (bench/live.py measures it).
+short socket timeout; at most `max_requests_per_second` connections are taken a second
+(the rest wait in the kernel's backlog or are refused there) and the page is rendered at
+most once a second. A flood of scrapes therefore costs a bounded, small share of the
+interpreter that the PLC poll thread shares (bench/live.py measures it).
 """
 
 from __future__ import annotations
@@ -262,6 +263,7 @@ class MetricsServer:
         self._closing = threading.Event()
         self._page = b""
         self._rendered = -render_seconds
+        self._next_slot = 0.0
         self._lock = threading.Lock()
         self.stats = ServerStats()
 
@@ -292,9 +294,21 @@ class MetricsServer:
         if self._sock is not None:
             self._sock.close()
 
+    def _pace(self) -> None:
+        """Take the next of `max_requests_per_second` slots (waiting for it): beyond the
+        rate, connections wait in the listen backlog and then the kernel refuses them,
+        at no cost to this process."""
+        with self._lock:
+            now = time.monotonic()
+            slot = max(now, self._next_slot)
+            self._next_slot = slot + 1.0 / self._cfg.max_requests_per_second
+        if slot > now:
+            self._closing.wait(slot - now)
+
     def _serve(self) -> None:
         assert self._sock is not None
         while not self._closing.is_set():
+            self._pace()
             try:
                 conn, _ = self._sock.accept()
             except TimeoutError:

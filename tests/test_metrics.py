@@ -51,7 +51,8 @@ def scrape(port: int) -> Samples:
 @pytest.fixture
 def metrics() -> Iterator[tuple[Metrics, MetricsServer]]:
     m = Metrics()
-    server = MetricsServer(m, MetricsConfig(port=0), render_seconds=0.0)
+    server = MetricsServer(m, MetricsConfig(port=0, max_requests_per_second=1000),
+                           render_seconds=0.0)
     server.start()
     yield m, server
     server.close()
@@ -135,7 +136,7 @@ async def test_driver_figures_are_read_at_scrape_time(
 
 def test_the_page_is_rendered_at_most_once_a_second() -> None:
     m = Metrics()
-    server = MetricsServer(m, MetricsConfig(port=0))
+    server = MetricsServer(m, MetricsConfig(port=0, max_requests_per_second=1000))
     server.start()
     try:
         for _ in range(20):
