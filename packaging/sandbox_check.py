@@ -35,6 +35,13 @@ async def serve():
     srv.close()
     await srv.wait_closed()
 asyncio.run(serve())
+# the monitoring endpoints ([live], [metrics]): foxglove-sdk's server threads and listeners
+from cellctl.config import LiveConfig, MetricsConfig
+from cellctl.live import LiveServer
+from cellctl.metrics import Metrics, MetricsServer
+live, scrape = LiveServer(LiveConfig(port=0)), MetricsServer(Metrics(), MetricsConfig(port=0))
+live.start(), scrape.start()
+live.close(), scrape.close()
 print("sandbox ok")
 """
 

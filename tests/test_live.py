@@ -12,6 +12,7 @@ import struct
 import threading
 import time
 from collections.abc import Callable, Iterator
+from pathlib import Path
 from typing import Any
 
 import orjson
@@ -19,7 +20,7 @@ import pytest
 from websockets.sync.client import ClientConnection, connect
 
 from cellctl.config import LiveConfig
-from cellctl.live import ListenError, LiveServer
+from cellctl.live import ListenError, LiveServer, layout
 from cellctl.record import foxglove, schemas
 from cellctl.record.writer import encode
 from cellctl.transform import Transform
@@ -274,3 +275,14 @@ def test_a_port_in_use_is_an_error_naming_the_key() -> None:
 def test_publish_on_an_unknown_topic_is_dropped_not_raised(server: LiveServer) -> None:
     server.publish("/no/such/topic", 1, b"{}")
     assert server.stats.dropped == 1
+
+
+def test_the_shipped_layout_is_the_generated_one_and_names_recorded_topics() -> None:
+    shipped = Path(__file__).resolve().parent.parent / "docs" / "foxglove" / "cellctl.json"
+    assert shipped.read_text(encoding="utf-8") == layout.layout_json(), (
+        "regenerate: python -m cellctl.live.layout > docs/foxglove/cellctl.json")
+    for path in layout.PATHS:
+        assert path.split(".", 1)[0] in schemas.TOPIC_BY_NAME, path
+    text = shipped.read_text(encoding="utf-8")
+    for topic in (schemas.MARKERS, schemas.LOG, schemas.FAULT):
+        assert f'"{topic}"' in text
