@@ -139,17 +139,33 @@ def test_nothing_is_queued_for_a_topic_nobody_subscribes_to(
     assert server.stats.queued == 0 and server.stats.sent == 0
 
 
-def test_a_latched_message_reaches_a_client_that_subscribes_later(server: LiveServer) -> None:
-    t_ns = 42
+def test_a_late_subscriber_gets_the_calibration_the_solution_and_the_state(
+        server: LiveServer) -> None:
     home = Transform.from_oat(1.0, 2.0, 3.0, 0.0, 0.0, 0.0)
-    server.publish(schemas.TF, t_ns, encode(foxglove.frame_transforms(
-        t_ns, [(foxglove.CAMERA, foxglove.HOME, home)])), latch="calibration")
+    valve = Transform.from_oat(500.0, 0.0, 0.0, 90.0, 0.0, 0.0)
+    server.publish(schemas.TF, 1, encode(foxglove.frame_transforms(
+        1, [(foxglove.CAMERA, foxglove.HOME, home)])))
+    for t_ns in (2, 3):  # the second solution replaces the first, not the calibration
+        server.publish(schemas.TF, t_ns, encode(foxglove.frame_transforms(
+            t_ns, [(foxglove.CAMERA, foxglove.VALVE, valve),
+                   (foxglove.VALVE, foxglove.PLATE_TARGET, valve)])))
+    for dest in ("Measuring", "Moving"):
+        server.publish(schemas.TRANSITION, 4, encode(
+            {"cycle_id": "c-1", "source": "Idle", "dest": dest, "trigger": "start"}))
+    server.publish(schemas.LOG, 5, encode(foxglove.log_message(5, "info", "not latched")))
     late = FoxgloveClient(server.port)
     try:
-        late.subscribe(schemas.TF)
-        topic, log_ns, msg = next(late.messages())
-        assert (topic, log_ns) == (schemas.TF, t_ns)
-        assert msg["transforms"][0]["child_frame_id"] == "home"
+        late.subscribe(schemas.TF, schemas.TRANSITION, schemas.LOG)
+        got: list[tuple[str, int, dict[str, Any]]] = []
+        for message in late.messages():
+            got.append(message)
+            if len(got) == 3:
+                break
+        tf = sorted((t_ns, [f["child_frame_id"] for f in msg["transforms"]])
+                    for topic, t_ns, msg in got if topic == schemas.TF)
+        assert tf == [(1, ["home"]), (3, ["valve", "plate_target"])]
+        (state,) = [msg["dest"] for topic, _, msg in got if topic == schemas.TRANSITION]
+        assert state == "Moving"
     finally:
         late.close()
 

@@ -20,6 +20,7 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
 import foxglove
+import orjson
 import structlog
 from foxglove.websocket import ChannelView, Client, ServerListener, WebSocketServer
 
@@ -76,6 +77,29 @@ class _Subscriptions(ServerListener):
 
 Message = tuple[str, int, bytes]
 
+#: topics whose last message a new subscriber gets at once: the state, the last fault,
+#: cycle, solution and calibration event, so that the panels are not empty until the next
+LATCHED_TOPICS = frozenset({schemas.TRANSITION, schemas.FAULT, schemas.CYCLE,
+                            schemas.SOLUTION, schemas.CALIBRATION})
+
+
+def _latch_key(topic: str, data: bytes) -> tuple[str, ...] | None:
+    """What a message replaces among the latched ones, None if it is not kept.
+
+    /tf: the frames it sets (the calibration's `home` and a solution's `valve`,
+    `tool_target`, `plate_target` come in different messages and are both kept; a /tf
+    message is rare, a few per cycle, so decoding it costs nothing that matters).
+    """
+    if topic in LATCHED_TOPICS:
+        return ()
+    if topic == schemas.TF:
+        try:
+            transforms = orjson.loads(data)["transforms"]
+            return tuple(sorted(str(t["child_frame_id"]) for t in transforms))
+        except (orjson.JSONDecodeError, KeyError, TypeError):
+            return None
+    return None
+
 
 class LiveServer:
     """Serves cell topics to Foxglove over WebSocket; `publish()` and `wants()` from any thread."""
@@ -86,9 +110,9 @@ class LiveServer:
         self._topics = {t.name: t for t in topics}
         self._name = name
         self._queue: deque[Message] = deque(maxlen=cfg.queue_size)
-        #: last message per (topic, latch key): sent again to a client that subscribes
-        #: (the calibration's frames, the last solution), as ROS latches a topic
-        self._latched: dict[tuple[str, str], Message] = {}
+        #: the last message of each latched kind, sent again to a client that subscribes
+        #: later (as ROS latches a topic): see `_latch_key`
+        self._latched: dict[tuple[str, tuple[str, ...]], Message] = {}
         self._rate_ns = {schemas.MARKERS: int(1e9 / cfg.markers_hz)}
         self._last_ns: dict[str, int] = {}
         self._subs = _Subscriptions(self._resend_latched)
@@ -177,19 +201,19 @@ class LiveServer:
         period = self._rate_ns.get(topic)
         return period is None or time.monotonic_ns() - self._last_ns.get(topic, 0) >= period
 
-    def publish(self, topic: str, log_time_ns: int, data: bytes, latch: str | None = None) -> None:
+    def publish(self, topic: str, log_time_ns: int, data: bytes) -> None:
         """Queue one message (JSON bytes of `topic`'s schema); returns at once.
 
-        Nobody subscribed: nothing is queued. `latch`: keep this as the last message of
-        its kind (e.g. "calibration" frames on /tf) and send it again to each client
-        that subscribes to the topic later.
+        Nobody subscribed to `topic`: nothing is queued (a latched kind is still kept
+        for a client that subscribes later).
         """
         if topic not in self._topics:
             self._unknown(topic)
             return
         message = (topic, log_time_ns, data)
-        if latch is not None:
-            self._latched[(topic, latch)] = message
+        key = _latch_key(topic, data)
+        if key is not None:
+            self._latched[(topic, key)] = message
         if not self._running or topic not in self._subs:
             return
         period = self._rate_ns.get(topic)
