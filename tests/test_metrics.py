@@ -6,6 +6,7 @@ from __future__ import annotations
 import asyncio
 import http.client
 import socket
+import threading
 import time
 from collections.abc import Iterator
 
@@ -17,6 +18,7 @@ from cellctl.contract import State
 from cellctl.faults import FaultCode
 from cellctl.io.plc_modbus import PlcClient, PlcRestored
 from cellctl.live import ListenError, LiveServer, is_loopback
+from cellctl.live.endpoints import start_endpoints
 from cellctl.metrics import (
     LinkFigures,
     Metrics,
@@ -181,3 +183,24 @@ def test_config_sections_default_to_off_on_loopback_and_reject_unknown_keys() ->
 def test_loopback_addresses() -> None:
     assert all(map(is_loopback, ("127.0.0.1", "127.1.2.3", "::1", "localhost")))
     assert not any(map(is_loopback, ("0.0.0.0", "::", "10.0.0.5", "cell-pc")))
+
+
+def test_endpoints_start_what_the_config_enables_and_nothing_when_one_port_is_taken() -> None:
+    off = start_endpoints(parse_config({}))
+    assert off.live is None and off.metrics_server is None
+    off.metrics.cycle_ended("ok")  # updates work with nothing served
+    both = start_endpoints(parse_config({"live": {"enabled": True, "port": 0},
+                                         "metrics": {"enabled": True, "port": 0}}))
+    try:
+        assert both.live is not None and both.metrics_server is not None
+        both.metrics.cycle_ended("aborted")
+        got = scrape(both.metrics_server.port)
+        assert got[("cellctl_cycles_total", (("result", "aborted"),))] == 1
+        live_port = both.live.port
+        with pytest.raises(ListenError, match=rf"live\.port {live_port}"):
+            start_endpoints(parse_config({"live": {"enabled": True, "port": live_port},
+                                          "metrics": {"enabled": True, "port": 0}}))
+        serving = [t for t in threading.enumerate() if t.name.startswith("cellctl-metrics")]
+        assert len(serving) == MetricsConfig().max_connections  # only `both`'s are left
+    finally:
+        both.close()
