@@ -17,6 +17,8 @@ from typing import Any
 
 import orjson
 import pytest
+import structlog
+import structlog.testing
 from websockets.sync.client import ClientConnection, connect
 
 from cellctl.config import LiveConfig
@@ -302,3 +304,14 @@ def test_the_shipped_layout_is_the_generated_one_and_names_recorded_topics() -> 
     text = shipped.read_text(encoding="utf-8")
     for topic in (schemas.MARKERS, schemas.LOG, schemas.FAULT):
         assert f'"{topic}"' in text
+
+
+def test_the_sdk_reports_a_bad_client_as_a_structured_warning(server: LiveServer) -> None:
+    with structlog.testing.capture_logs() as logs:
+        with socket.create_connection(("127.0.0.1", server.port), timeout=5) as sock:
+            sock.sendall(b"GET / HTTP/1.1\r\nHost: x\r\n\r\n")  # no WebSocket upgrade
+            sock.recv(1024)
+        _until(lambda: any("handshake" in e["event"] for e in logs), what="the SDK's line")
+    (line,) = [e for e in logs if "handshake" in e["event"]]
+    assert line["log_level"] == "warning"
+    assert line["logger"].startswith("foxglove")

@@ -13,6 +13,7 @@ nobody pays for encoding a view nobody watches; marker frames are also capped in
 from __future__ import annotations
 
 import contextlib
+import logging
 import threading
 import time
 from collections import deque
@@ -46,6 +47,23 @@ class LiveStats:
     queued: int      #: messages waiting for the sender now
     clients: int     #: clients connected now
     rejected: int    #: connections refused at the client cap
+
+
+class _ToStructlog(logging.Handler):
+    """foxglove-sdk logs (a client's failed handshake, a reset) through stdlib logging:
+    pass them on as structured events, as cellctl's own lines are, not bare text. They
+    are about a viewer, never about the cell: a warning at most."""
+
+    def emit(self, record: logging.LogRecord) -> None:
+        log.log(min(record.levelno, logging.WARNING), "foxglove-sdk: " + record.getMessage(),
+                logger=record.name)
+
+
+def _route_sdk_logs() -> None:
+    sdk = logging.getLogger("foxglove")
+    if not any(isinstance(h, _ToStructlog) for h in sdk.handlers):
+        sdk.addHandler(_ToStructlog(logging.WARNING))
+        sdk.propagate = False
 
 
 class _Subscriptions(ServerListener):
@@ -134,6 +152,7 @@ class LiveServer:
     def start(self) -> None:
         """Listen on `live.host`/`live.port`; raises ListenError (naming the key) if it cannot."""
         listener = listen(self._cfg.host, self._cfg.port, "live", backlog=self._cfg.max_clients)
+        _route_sdk_logs()
         try:
             # our channels reach this server only; the context lives as long as they do
             self._context = context = foxglove.Context()
