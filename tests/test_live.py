@@ -22,7 +22,7 @@ import structlog.testing
 from websockets.sync.client import ClientConnection, connect
 
 from cellctl.config import LiveConfig
-from cellctl.live import ListenError, LiveServer, layout
+from cellctl.live import ListenError, LiveServer, gate, layout
 from cellctl.record import foxglove, schemas
 from cellctl.record.writer import encode
 from cellctl.transform import Transform
@@ -315,3 +315,22 @@ def test_the_sdk_reports_a_bad_client_as_a_structured_warning(server: LiveServer
     (line,) = [e for e in logs if "handshake" in e["event"]]
     assert line["log_level"] == "warning"
     assert line["logger"].startswith("foxglove")
+
+
+def test_connections_that_never_handshake_do_not_keep_the_places(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(gate, "HANDSHAKE_SECONDS", 0.2)
+    live = LiveServer(LiveConfig(port=0, max_clients=2))
+    live.start()
+    idle = [socket.create_connection(("127.0.0.1", live.port)) for _ in range(2)]
+    try:
+        _until(lambda: live.stats.clients == 2, what="the idle connections")
+        _until(lambda: live.stats.clients == 0, what="the idle connections to be dropped")
+        viewer = FoxgloveClient(live.port)  # a place is free again
+        time.sleep(0.4)  # past the handshake deadline: a real client is not dropped
+        assert live.stats.clients == 1
+        viewer.close()
+    finally:
+        for sock in idle:
+            sock.close()
+        live.close()

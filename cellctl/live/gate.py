@@ -30,11 +30,14 @@ _CHUNK = 64 * 1024
 _REFUSED_LINGER = 1.0
 _MAX_REFUSED = 16
 _REFUSED = "refused"
+#: a connection whose WebSocket handshake is not done (no byte from the server) within
+#: this long is dropped, so idle connections cannot hold the places of `max_clients`
+HANDSHAKE_SECONDS = 5.0
 _REFUSAL = (b"HTTP/1.1 503 Service Unavailable\r\nContent-Type: text/plain\r\n"
             b"Connection: close\r\nContent-Length: 22\r\n\r\ntoo many live clients\n")
 
 
-@dataclass
+@dataclass(eq=False)  # hashed by identity: a key of the handshake deadlines
 class _Side:
     sock: socket.socket
     #: bytes read from the other side, waiting to be written to this one
@@ -66,6 +69,8 @@ class ClientGate:
         self._thread: threading.Thread | None = None
         #: refused connections being read to their end, with the time they are closed anyway
         self._refused: dict[socket.socket, float] = {}
+        #: client sides whose server has not answered yet, with their handshake deadline
+        self._handshakes: dict[_Side, float] = {}
         self.stats = GateStats()
 
     @property
@@ -96,7 +101,8 @@ class ClientGate:
 
     def _run(self) -> None:
         while not self._closing:
-            for key, events in self._selector.select(_REFUSED_LINGER if self._refused else None):
+            waiting = self._refused or self._handshakes
+            for key, events in self._selector.select(_REFUSED_LINGER if waiting else None):
                 if self._closing:
                     return
                 try:
@@ -110,7 +116,7 @@ class ClientGate:
                     log.exception("live gate step failed")
                     if isinstance(key.data, _Side):
                         self._drop(key.data)
-            self._expire_refused()
+            self._expire()
 
     def _accept(self) -> None:
         try:
@@ -139,6 +145,7 @@ class ClientGate:
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         a, b = _Side(client), _Side(upstream)
         a.peer, b.peer = b, a
+        self._handshakes[a] = time.monotonic() + HANDSHAKE_SECONDS
         self._interest(a)
         self._interest(b)
         self.stats.clients += 1
@@ -171,11 +178,16 @@ class ClientGate:
         self._selector.unregister(sock)
         sock.close()
 
-    def _expire_refused(self) -> None:
+    def _expire(self) -> None:
         now = time.monotonic()
         for sock, deadline in list(self._refused.items()):
             if now > deadline:
                 self._close_refused(sock)
+        for side, deadline in list(self._handshakes.items()):
+            if now > deadline:
+                log.warning("live view client dropped: no WebSocket handshake",
+                            seconds=HANDSHAKE_SECONDS)
+                self._drop(side)
 
     def _service(self, side: _Side, events: int) -> None:
         peer = side.peer
@@ -191,6 +203,7 @@ class ClientGate:
                     self._drop(side)
                     return
                 peer.pending += data
+                self._handshakes.pop(peer, None)  # the server answered: no deadline now
                 del peer.pending[:peer.sock.send(peer.pending)]
         except (BlockingIOError, InterruptedError):
             pass
@@ -222,6 +235,7 @@ class ClientGate:
             return
         for s in (side, side.peer):
             assert s is not None
+            self._handshakes.pop(s, None)
             s.closed = True
             if s.events:
                 self._selector.unregister(s.sock)
