@@ -8,8 +8,10 @@
    slots missed (polls longer than the period), the longest pc_heartbeat gap the PLC saw
    (sampled every 2 ms in the sim) and PlcLost events. Target: no missed heartbeat.
 2. Live view publish cost: ns per `publish()` with no client, with a client subscribed to
-   everything, and with a client that never reads; and the sender thread's CPU for a
-   cell-like stream (100 Hz marker frames, 10 Hz scene updates, transforms and log lines).
+   everything, and with a client that never reads.
+3. Live view CPU: this process's share of a core while a cell-like stream (100 Hz marker
+   frames, scene updates at live.markers_hz, log lines) is encoded and published, with no
+   client and with a viewer in another process subscribed to everything.
 
 Run: `python bench/live.py` (about a minute).
 """
@@ -244,8 +246,6 @@ def bench_publish() -> None:
     frame = {"cycle_id": "c-1", "window": "measure", "frame": 1, "t_source": 0.0,
              "t_receive": 0.0, "markers": np.random.default_rng(0).normal(size=(7, 3)) * 100}
     frame_bytes = encode(frame)
-    scene = encode(foxglove.scene_update(0, "measure", frame["markers"].tolist(), "measure"))
-    line = encode(foxglove.log_message(0, "info", "cycle_started cycle_id=c-1 valve_code=3"))
     n = 20_000
     print(f"\nlive view: publish() of a {len(frame_bytes)} B marker frame (n={n})")
     for label in ("no client", "one client subscribed to everything", "one client never reads"):
@@ -274,35 +274,85 @@ def bench_publish() -> None:
         s = live.stats
         print(f"  {label:36s}: median {median:6.0f} ns  p99 {p99:7.0f} ns  max "
               f"{max(costs) / 1000:7.1f} us;  sent {s.sent}, dropped {s.dropped}")
-        if label.startswith("one client sub"):
-            _stream_cpu(live, frame_bytes, scene, line)
         stop.set()
         if stuck is not None:
             stuck.close()
         live.close()
 
 
-def _stream_cpu(live: LiveServer, frame: bytes, scene: bytes, line: bytes) -> None:
-    """CPU of the whole process while a cell-like stream is published for 5 s."""
+#: a viewer in another process, so that its CPU is not counted as the controller's
+VIEWER = """
+import json, sys, time
+from websockets.sync.client import connect
+port, seconds, topics = int(sys.argv[1]), float(sys.argv[2]), int(sys.argv[3])
+with connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1"], max_queue=None) as ws:
+    ids = []
+    while len(ids) < topics:
+        msg = json.loads(ws.recv(timeout=5))
+        if msg["op"] == "advertise":
+            ids += [c["id"] for c in msg["channels"]]
+    ws.send(json.dumps({"op": "subscribe", "subscriptions": [
+        {"id": i + 1, "channelId": c} for i, c in enumerate(ids)]}))
+    end, got = time.monotonic() + seconds, 0
+    while time.monotonic() < end:
+        try:
+            ws.recv(timeout=0.2)
+            got += 1
+        except TimeoutError:
+            pass
+print(got)
+"""
+
+
+def bench_stream() -> None:
+    """Process CPU while a cell-like stream is published for 5 s, without and with a
+    viewer (in another process) subscribed to everything: the difference is the view's."""
+    rng = np.random.default_rng(0)
+    line = encode(foxglove.log_message(0, "info", "cycle_started cycle_id=c-1 valve_code=3"))
     seconds = 5.0
-    cpu0, t0 = time.process_time(), time.monotonic()
-    i = 0
-    while time.monotonic() - t0 < seconds:
-        i += 1
-        live.publish(schemas.MOCAP, i, frame)
-        if live.wants(schemas.MARKERS):
-            live.publish(schemas.MARKERS, i, scene)
-        if i % 10 == 0:
-            live.publish(schemas.LOG, i, line)
-        time.sleep(0.01)  # 100 frames a second
-    cpu = time.process_time() - cpu0
-    wall = time.monotonic() - t0
-    print(f"  cell-like stream (100 Hz frames, markers at live.markers_hz, 10 Hz log) to one "
-          f"client: {100 * cpu / wall:.1f} % of a core for the whole process "
-          "(publisher, sender, gate, server, and the reading client itself)")
+    print("\nlive view: a cell-like stream for 5 s (100 marker frames/s of 7 markers, scene "
+          "updates at live.markers_hz, 10 log lines/s)")
+    for with_viewer in (False, True):
+        live = LiveServer(LiveConfig(port=0))
+        live.start()
+        viewer = None
+        if with_viewer:
+            viewer = subprocess.Popen(
+                [sys.executable, "-c", VIEWER, str(live.port), str(seconds + 1.0),
+                 str(len(schemas.TOPICS))], stdout=subprocess.PIPE)
+            deadline = time.monotonic() + 10
+            while not live.wants(schemas.MOCAP):
+                if time.monotonic() > deadline:
+                    raise SystemExit("bench: the viewer did not subscribe")
+                time.sleep(0.01)
+        cpu0, t0 = time.process_time(), time.monotonic()
+        i = 0
+        while time.monotonic() - t0 < seconds:
+            i += 1
+            markers = rng.normal(size=(7, 3)) * 100
+            live.publish(schemas.MOCAP, i, encode({
+                "cycle_id": "c-1", "window": "measure", "frame": i, "t_source": 0.0,
+                "t_receive": 0.0, "markers": markers}))
+            if live.wants(schemas.MARKERS):
+                live.publish(schemas.MARKERS, i, encode(foxglove.scene_update(
+                    i, "measure", markers.tolist(), "measure")))
+            if i % 10 == 0:
+                live.publish(schemas.LOG, i, line)
+            time.sleep(0.01)
+        share = 100 * (time.process_time() - cpu0) / (time.monotonic() - t0)
+        received = ""
+        if viewer is not None:
+            out, _ = viewer.communicate(timeout=30)
+            received = f", the viewer received {int(out)} messages"
+        label = "one viewer subscribed to everything" if with_viewer else "no client"
+        print(f"  {label:36s}: {share:4.1f} % of a core for this process (the encoding "
+              f"above included){received}; sent {live.stats.sent}, dropped "
+              f"{live.stats.dropped}")
+        live.close()
 
 
 if __name__ == "__main__":
     configure_logging("error")
     asyncio.run(bench_flood())
     bench_publish()
+    bench_stream()

@@ -32,8 +32,10 @@ from cellctl.record import schemas
 
 log = structlog.get_logger()
 
-#: the sender takes the queue at most this often: one wake-up for a burst of messages
-_COALESCE_SECONDS = 0.02
+#: the sender takes the queue at most this often, as the recorder's writer does: a burst
+#: costs one wake-up of the sender, the server and the gate, not one per message (a third
+#: of the CPU at 0.02 s, bench/live.py), and a view 0.1 s late is still live
+_COALESCE_SECONDS = 0.1
 _UNKNOWN_LOG_SECONDS = 60.0
 
 
