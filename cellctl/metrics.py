@@ -277,7 +277,7 @@ class MetricsServer:
         """Listen; raises ListenError naming `metrics.port`/`metrics.host` if it cannot."""
         self._sock = sock = listen(self._cfg.host, self._cfg.port, "metrics",
                                    backlog=self._cfg.max_connections)
-        sock.settimeout(0.5)  # accept wakes up to see close()
+        sock.setblocking(True)  # idle threads sleep in accept(); close() wakes them
         for i in range(self._cfg.max_connections):
             thread = threading.Thread(target=self._serve, name=f"cellctl-metrics-{i}",
                                       daemon=True)
@@ -311,8 +311,6 @@ class MetricsServer:
             self._pace()
             try:
                 conn, _ = self._sock.accept()
-            except TimeoutError:
-                continue
             except OSError:
                 if self._closing.is_set():
                     return
