@@ -334,3 +334,27 @@ def test_connections_that_never_handshake_do_not_keep_the_places(
         for sock in idle:
             sock.close()
         live.close()
+
+
+def _open_sockets() -> int:
+    return sum(os.readlink(f"/proc/self/fd/{fd}").startswith("socket:")
+               for fd in os.listdir("/proc/self/fd") if os.path.exists(f"/proc/self/fd/{fd}"))
+
+
+def test_close_lets_go_of_every_socket_even_a_stuck_clients() -> None:
+    warm = LiveServer(LiveConfig(port=0))  # the SDK keeps a few sockets process-wide
+    warm.start()
+    warm.close()
+    before = _open_sockets()
+    live = LiveServer(LiveConfig(port=0))
+    live.start()
+    viewer = FoxgloveClient(live.port)
+    stuck = _stuck_client(live.port, [viewer.channels[schemas.LOG]["id"]])
+    _until(lambda: live.wants(schemas.LOG), what="the stuck client's subscription")
+    for i in range(2000):  # enough to park the stuck client's server side in the gate
+        live.publish(schemas.LOG, i, b'{"message":"' + b"x" * 4000 + b'"}')
+    _until(lambda: live.stats.sent == 2000, what="the sender")
+    viewer.close()
+    live.close()
+    stuck.close()
+    _until(lambda: _open_sockets() <= before, what="every socket to be closed")

@@ -30,6 +30,8 @@ _CHUNK = 64 * 1024
 _REFUSED_LINGER = 1.0
 _MAX_REFUSED = 16
 _REFUSED = "refused"
+#: how often deadlines are looked at while any is pending
+_EXPIRY_TICK = 0.25
 #: a connection whose WebSocket handshake is not done (no byte from the server) within
 #: this long is dropped, so idle connections cannot hold the places of `max_clients`
 HANDSHAKE_SECONDS = 5.0
@@ -71,6 +73,9 @@ class ClientGate:
         self._refused: dict[socket.socket, float] = {}
         #: client sides whose server has not answered yet, with their handshake deadline
         self._handshakes: dict[_Side, float] = {}
+        #: the client side of every connection relayed now (a parked socket is in no
+        #: selector map, so close() finds it here)
+        self._clients: set[_Side] = set()
         self.stats = GateStats()
 
     @property
@@ -90,19 +95,20 @@ class ClientGate:
             self._wake_w.send(b"x")
         if self._thread is not None:
             self._thread.join(timeout)
+        for side in list(self._clients):
+            self._drop(side)
         for key in list(self._selector.get_map().values()):
             with contextlib.suppress(OSError):
                 key.fileobj.close()  # type: ignore[union-attr]
         self._selector.close()
         self._wake_w.close()
-        self.stats.clients = 0
 
     # -- the relay thread --------------------------------------------------------------------
 
     def _run(self) -> None:
         while not self._closing:
             waiting = self._refused or self._handshakes
-            for key, events in self._selector.select(_REFUSED_LINGER if waiting else None):
+            for key, events in self._selector.select(_EXPIRY_TICK if waiting else None):
                 if self._closing:
                     return
                 try:
@@ -146,6 +152,7 @@ class ClientGate:
         a, b = _Side(client), _Side(upstream)
         a.peer, b.peer = b, a
         self._handshakes[a] = time.monotonic() + HANDSHAKE_SECONDS
+        self._clients.add(a)
         self._interest(a)
         self._interest(b)
         self.stats.clients += 1
@@ -236,6 +243,7 @@ class ClientGate:
         for s in (side, side.peer):
             assert s is not None
             self._handshakes.pop(s, None)
+            self._clients.discard(s)
             s.closed = True
             if s.events:
                 self._selector.unregister(s.sock)

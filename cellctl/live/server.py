@@ -44,7 +44,7 @@ class LiveStats:
     """A snapshot of the live server's counters (since start)."""
 
     sent: int        #: messages taken by the sender (handed to the WebSocket server)
-    dropped: int     #: messages lost: queue full (the oldest go first), or not running
+    dropped: int     #: messages lost: queue full (the oldest go first), or an unknown topic
     throttled: int   #: marker frames left out by the rate cap
     queued: int      #: messages waiting for the sender now
     clients: int     #: clients connected now
@@ -75,9 +75,6 @@ class _Subscriptions(ServerListener):
         self._by_topic: dict[str, set[int]] = {}
         self._lock = threading.Lock()
         self._on_subscribe = on_subscribe
-
-    def topics(self) -> frozenset[str]:
-        return frozenset(self._by_topic)
 
     def __contains__(self, topic: str) -> bool:
         return topic in self._by_topic  # a dict lookup: no lock needed to read
