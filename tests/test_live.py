@@ -238,16 +238,18 @@ def test_a_client_that_never_reads_blocks_neither_publish_nor_other_clients(
         _until(lambda: server.wants(schemas.CYCLE), what="the reading client's subscription")
         line = orjson.dumps({"message": "x" * 4000})
         n = 3000  # 12 MB: far beyond the socket buffers, the gate's and the server's backlog
-        worst = 0.0
-        for i in range(n):
-            t0 = time.perf_counter()
-            server.publish(schemas.LOG, i, line)
-            worst = max(worst, time.perf_counter() - t0)
-            if i % 100 == 0:
-                time.sleep(0.001)  # a paced publisher, as the recorder's writer is
+        def publisher() -> None:
+            for i in range(n):
+                server.publish(schemas.LOG, i, line)
+                if i % 100 == 0:
+                    time.sleep(0.001)  # a paced publisher, as the recorder's writer is
+
+        thread = threading.Thread(target=publisher, daemon=True)
+        thread.start()
+        thread.join(timeout=60)  # a hang detector, not a speed target
+        assert not thread.is_alive(), "publish() waited for the client that never reads"
         _until(lambda: server.stats.sent + server.stats.dropped == n,
                what="the sender to keep up")
-        assert worst < 0.5  # generous: a blocked publish would hang here, not be slow
         done = threading.Event()
         server.publish(schemas.CYCLE, n, encode({"cycle_id": "last", "result": "ok"}))
         for topic, _, msg in client.messages():
