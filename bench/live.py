@@ -247,7 +247,9 @@ def bench_publish() -> None:
              "t_receive": 0.0, "markers": np.random.default_rng(0).normal(size=(7, 3)) * 100}
     frame_bytes = encode(frame)
     n = 20_000
-    print(f"\nlive view: publish() of a {len(frame_bytes)} B marker frame (n={n})")
+    print(f"\nlive view: publish() of a {len(frame_bytes)} B marker frame (n={n}, a burst of "
+          "tens of thousands a second: beyond live.queue_size per 0.1 s round the oldest "
+          "are dropped, by design)")
     for label in ("no client", "one client subscribed to everything", "one client never reads"):
         live = LiveServer(LiveConfig(port=0))
         live.start()
