@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import os
 import sys
 from collections.abc import Callable, MutableMapping
 from typing import Any, TextIO
@@ -16,6 +17,8 @@ from typing import Any, TextIO
 import structlog
 from structlog.typing import Processor
 
+#: the levels `--log-level` takes
+LOG_LEVELS = ("debug", "info", "warning", "error")
 #: a processor that hands the event dict on (the renderer comes later)
 EventProcessor = Callable[[Any, str, MutableMapping[str, Any]], MutableMapping[str, Any]]
 #: the processors added with `add_processor`, in order (a tuple: swapped, never mutated,
@@ -68,7 +71,10 @@ class _Unfailing:
 def configure_logging(
     level: str = "info", json: bool | None = None, stream: TextIO | None = None
 ) -> None:
-    """Configure structlog once for the process; `json=None` picks by whether stdout is a tty."""
+    """Configure structlog once for the process; `json=None` picks by whether stdout is a tty.
+    The readable renderer has no colours when NO_COLOR is set (https://no-color.org)."""
+    if level not in LOG_LEVELS:
+        raise ValueError(f"log level {level!r}: expected one of {', '.join(LOG_LEVELS)}")
     out = stream or sys.stdout
     if json is None:
         json = not out.isatty()
@@ -81,14 +87,15 @@ def configure_logging(
         structlog.processors.TimeStamper(fmt="iso", utc=True),
     ]
     renderer: Processor = (
-        structlog.processors.JSONRenderer() if json else structlog.dev.ConsoleRenderer()
+        structlog.processors.JSONRenderer() if json
+        else structlog.dev.ConsoleRenderer(colors=not os.environ.get("NO_COLOR"))
     )
     # pymodbus (the simulator's server; the driver uses its CRC) logs through stdlib
     # logging; the PLC driver reports link loss and recovery itself, as structured events.
     logging.getLogger("pymodbus").setLevel(logging.CRITICAL)
     structlog.configure(
         processors=[*processors, renderer],
-        wrapper_class=structlog.make_filtering_bound_logger(logging.getLevelName(level.upper())),
+        wrapper_class=structlog.make_filtering_bound_logger(getattr(logging, level.upper())),
         logger_factory=structlog.PrintLoggerFactory(_Unfailing(out)),  # type: ignore[arg-type]
         cache_logger_on_first_use=False,
     )

@@ -357,8 +357,8 @@ async def test_operator_script_runs_cycles(sim: PlcSim) -> None:
 
 def test_sim_command_dispatches_to_the_plc_simulator() -> None:
     parser = argparse.ArgumentParser()
-    sim_command.register(parser.add_subparsers())
-    args = parser.parse_args(["sim", "plc", "--port", "0", "--cycles", "1"])
+    sim_command.add_arguments(parser)
+    args = parser.parse_args(["plc", "--port", "0", "--cycles", "1"])
     assert args.simulator is sim_plc
     assert (args.port, args.cycles, args.no_operator) == (0, 1, False)
 

@@ -7,20 +7,13 @@ are printed, they do not fail it), 2 with every problem when not.
 from __future__ import annotations
 
 import argparse
-from typing import Any
 
 from cellctl.commands import load_config_or_explain
 from cellctl.config import CellConfig, layout_warnings
 
 
-def register(subparsers: Any) -> None:
-    parser = subparsers.add_parser(
-        "check-config",
-        help="validate a cell config file and print a summary",
-        description=__doc__,
-    )
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("file", help="the cell TOML file")
-    parser.set_defaults(func=run)
 
 
 def _fmt(v: tuple[float, ...]) -> str:

@@ -9,6 +9,7 @@ motion sent, the positioning error against the simulated truth and the cycle tim
 
 from __future__ import annotations
 
+import argparse
 import asyncio
 import tempfile
 from pathlib import Path
@@ -22,16 +23,13 @@ from cellctl.logs import configure_logging
 from cellctl.runtime import stamp
 
 
-def register(subparsers: Any) -> None:
-    parser = subparsers.add_parser("demo", help="run a simulated cell: calibration and cycles",
-                                   description=__doc__)
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--cycles", type=int, default=5, help="cycles to run (default 5)")
     parser.add_argument("--logs", type=Path, default=Path("logs"),
                         help="where the recording and the log go (default ./logs)")
     parser.add_argument("--fault", choices=sorted(FAULTS),
                         help="take one cycle down this fault path, then RESET")
     parser.add_argument("--seed", type=int, default=0, help="casting poses and marker noise")
-    parser.set_defaults(func=run)
 
 
 def run(args: Any) -> int:

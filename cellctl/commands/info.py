@@ -12,19 +12,15 @@ import json
 import sys
 from datetime import datetime
 from pathlib import Path
-from typing import Any
 
 from cellctl.record.info import FileInfo, file_info
 
 
-def register(subparsers: Any) -> None:
-    parser = subparsers.add_parser("info", help="summarise recordings (span, cycles, faults)",
-                                   description=__doc__)
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("files", nargs="+", type=Path, help="MCAP recordings")
     parser.add_argument("--scan", action="store_true",
                         help="read every record (checks CRCs) instead of trusting the index")
     parser.add_argument("--json", action="store_true", help="one JSON object per file")
-    parser.set_defaults(func=run)
 
 
 def _time(t_ns: int | None) -> str:

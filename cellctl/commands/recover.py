@@ -11,18 +11,14 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
-from typing import Any
 
 from cellctl.record import schemas
 from cellctl.record.recover import recover
 
 
-def register(subparsers: Any) -> None:
-    parser = subparsers.add_parser("recover", help="copy what a damaged recording holds",
-                                   description=__doc__)
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("source", type=Path, help="the damaged or unfinished recording")
     parser.add_argument("target", type=Path, help="the new file (must not exist)")
-    parser.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:

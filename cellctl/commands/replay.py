@@ -13,14 +13,11 @@ import sys
 import time
 from datetime import datetime
 from pathlib import Path
-from typing import Any
 
 from cellctl.record.replay import Filters, expand_paths, replay, table, to_csv, to_json, totals
 
 
-def register(subparsers: Any) -> None:
-    parser = subparsers.add_parser("replay", help="audit and re-verify recorded cycles",
-                                   description=__doc__)
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("paths", nargs="+", type=Path, metavar="FILE|DIR",
                         help="recordings, or directories of them")
     parser.add_argument("--since", type=_when, metavar="TIME",
@@ -36,7 +33,6 @@ def register(subparsers: Any) -> None:
                         "('-': stdout, instead of the table)")
     parser.add_argument("--csv", type=Path, metavar="FILE", help="write the audit as CSV "
                         "('-': stdout, instead of the table)")
-    parser.set_defaults(func=run)
 
 
 def _when(text: str) -> float:

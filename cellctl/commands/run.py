@@ -8,6 +8,7 @@ SIGTERM. SIGTERM / SIGINT stop a moving robot, close the recording and exit 0.
 
 from __future__ import annotations
 
+import argparse
 import asyncio
 import signal
 from typing import Any
@@ -16,23 +17,17 @@ import structlog
 
 from cellctl.commands import load_config_or_explain
 from cellctl.io.plc_modbus import StatusBlock
-from cellctl.logs import configure_logging
+from cellctl.logs import LOG_LEVELS, configure_logging
 from cellctl.runtime import CellRuntime
 from cellctl.states import State
 from cellctl.systemd import Notifier, WatchdogFeeder, service_paths, watchdog_interval
 
 log = structlog.get_logger()
 
-LOG_LEVELS = ("debug", "info", "warning", "error")
-
-
-def register(subparsers: Any) -> None:
-    parser = subparsers.add_parser("run", help="run the cell controller (the service)",
-                                   description=__doc__)
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", required=True, metavar="FILE", help="the cell TOML file")
     parser.add_argument("--log-level", default="info", choices=LOG_LEVELS,
                         help="log level (default info); JSON lines when stdout is not a tty")
-    parser.set_defaults(func=run)
 
 
 def run(args: Any) -> int:

@@ -12,7 +12,6 @@ import argparse
 import json
 import sys
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
@@ -25,12 +24,7 @@ from cellctl.solver import Calibration, CycleSolution, SolutionOutOfLimits, solv
 from cellctl.transform import FloatArray
 
 
-def register(subparsers: Any) -> None:
-    parser = subparsers.add_parser(
-        "solve",
-        help="solve one cycle offline from a file of marker frames",
-        description=__doc__,
-    )
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", required=True, help="the cell TOML file")
     parser.add_argument(
         "--markers", required=True, help="marker frames, JSON lines in the contract's format"
@@ -40,7 +34,6 @@ def register(subparsers: Any) -> None:
         "--calibration", help="calibration file (default: <state_dir>/calibration.json)"
     )
     parser.add_argument("--json", action="store_true", help="print the result as JSON")
-    parser.set_defaults(func=run)
 
 
 def read_marker_file(path: Path, mocap: MocapConfig) -> list[FloatArray]:

@@ -252,20 +252,34 @@ class MocapSim(TcpStreamSim[TcpClient]):
 
 def add_cli(parser: argparse.ArgumentParser) -> None:
     """Arguments of `cellctl sim mocap`."""
-    parser.add_argument("--protocol", choices=("jsonl", "qtm", "natnet"), default="jsonl")
-    parser.add_argument("--host", default="127.0.0.1")
-    parser.add_argument("--port", type=int, help="default: the protocol's (7010, 22223, 1510)")
-    parser.add_argument("--rate", type=float, default=100.0, help="frames per second")
-    parser.add_argument("--seed", type=int, default=0, help="noise and casting placement")
-    parser.add_argument("--sigma", type=float, default=0.4, help="marker noise per axis (mm)")
-    parser.add_argument("--strays", type=int, default=0, help="stray points per frame")
-    parser.add_argument("--dropout", type=float, default=0.0, help="marker dropout probability")
-    parser.add_argument("--rod", action="store_true", help="the T-rod is on the flange")
+    parser.add_argument("--protocol", choices=("jsonl", "qtm", "natnet"), default="jsonl",
+                        help="the wire format to stream: jsonl (the generic bridge), qtm "
+                        "(Qualisys QTM RT) or natnet (OptiTrack Motive) (default jsonl)")
+    parser.add_argument("--host", default="127.0.0.1",
+                        help="address to listen on (default 127.0.0.1)")
+    parser.add_argument("--port", type=int,
+                        help="TCP port (default: the protocol's, 7010, 22223 or 1510)")
+    parser.add_argument("--rate", type=float, default=100.0,
+                        help="frames per second (default 100)")
+    parser.add_argument("--seed", type=int, default=0,
+                        help="seed of the noise and of the casting's pose (default 0)")
+    parser.add_argument("--sigma", type=float, default=0.4,
+                        help="marker noise per axis in mm (default 0.4)")
+    parser.add_argument("--strays", type=int, default=0,
+                        help="stray points (reflections) added to each frame (default 0)")
+    parser.add_argument("--dropout", type=float, default=0.0,
+                        help="probability that a marker is missing from a frame (default 0)")
+    parser.add_argument("--rod", action="store_true",
+                        help="the calibration T-rod is on the flange (shown in the frames)")
     parser.add_argument("--no-valve", action="store_true", help="no casting in the cell")
-    parser.add_argument("--config", help="cell TOML: rod model and recipes from it")
-    parser.add_argument("--recipe", type=int, help="valve code whose marker model to show")
-    parser.add_argument("--natnet-version", default="4.1", help="NatNet stream version, >= 3.0")
-    parser.add_argument("--duration", type=float, default=0.0, help="seconds; 0 = until killed")
+    parser.add_argument("--config", metavar="FILE",
+                        help="cell TOML: take the T-rod and the recipes' markers from it")
+    parser.add_argument("--recipe", type=int, metavar="CODE",
+                        help="valve code whose markers the casting carries (needs --config)")
+    parser.add_argument("--natnet-version", default="4.1",
+                        help="NatNet stream version to speak, 3.0 or later (default 4.1)")
+    parser.add_argument("--duration", type=float, default=0.0,
+                        help="stop after this many seconds; 0 = until Ctrl-C (default 0)")
 
 
 def _scene_from_args(args: argparse.Namespace) -> Scene:

@@ -280,19 +280,24 @@ class PlcSim:
 
 
 def add_cli(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--config", help="cell TOML: take port, unit id, register bases and "
-                        "serial line settings from its [plc] section (flags below override)")
+    """Options of `cellctl sim plc`."""
+    parser.add_argument("--config", metavar="FILE",
+                        help="cell TOML: take port, unit id, register bases and serial line "
+                        "settings from its [plc] section (the options below override it)")
     parser.add_argument("--host", help="address to listen on (default 127.0.0.1)")
     parser.add_argument("--port", type=int, help="TCP port, 0 = any free one (default 5020)")
     parser.add_argument("--unit-id", type=int, help="Modbus unit id (default 1)")
-    parser.add_argument("--serial-port", help="serve Modbus RTU instead of TCP on this serial "
-                        "device (the far end of cellctl's plc.serial_port)")
-    parser.add_argument("--valve-code", type=int, default=1, help="recipe the operator starts")
+    parser.add_argument("--serial-port", metavar="DEVICE",
+                        help="serve Modbus RTU instead of TCP on this serial device (the far "
+                        "end of cellctl's plc.serial_port)")
+    parser.add_argument("--valve-code", type=int, default=1,
+                        help="valve code the operator puts in register 2 (default 1)")
     parser.add_argument("--pace", type=float, default=1.0,
-                        help="seconds the operator takes between steps (default 1.0)")
-    parser.add_argument("--cycles", type=int, default=0, help="welds to do, 0 = forever")
+                        help="seconds the operator takes between steps (default 1)")
+    parser.add_argument("--cycles", type=int, default=0,
+                        help="welds to do, then stop; 0 = forever (default 0)")
     parser.add_argument("--no-operator", action="store_true",
-                        help="only serve registers and heartbeat; no operator script")
+                        help="only serve the registers and the heartbeat; no operator script")
 
 
 def _sim_from_args(args: argparse.Namespace) -> PlcSim:
@@ -335,6 +340,9 @@ def run_cli(args: argparse.Namespace) -> int:
     try:
         sim = _sim_from_args(args)
         return asyncio.run(_serve(sim, args))
-    except (ConfigError, OSError) as err:
+    except ConfigError as err:
         print(f"cellctl sim plc: {err}", file=sys.stderr)
+        return 2
+    except OSError as err:
+        print(f"cellctl sim plc: cannot serve: {err.strerror or err}", file=sys.stderr)
         return 1
