@@ -21,6 +21,7 @@ import numpy as np
 
 from cellctl.config import CellConfig, Recipe
 from cellctl.contract import Command, StatusBit
+from cellctl.faults import FaultCode
 from cellctl.io.plc_modbus import StatusBlock
 from cellctl.runtime import CellRuntime
 from cellctl.sim.mocap import MocapSim
@@ -41,6 +42,37 @@ FAULTS: dict[str, tuple[int, str]] = {  # kind -> (fault code expected, what the
 DEMO_SPEED_SCALE = 20.0
 #: how long one operator step may take before the demo calls the cycle failed (s)
 STEP_TIMEOUT = 20.0
+
+
+def reference_config_path() -> Path:
+    """The reference cell the demo runs on (examples/cell.toml), shipped in the package so
+    that `cellctl demo` works wherever cellctl is installed."""
+    return Path(__file__).resolve().parent / "data" / "cell.toml"
+
+
+def tolerance_text(cfg: CellConfig) -> str:
+    """The recipes' positioning tolerance, as the accuracy's target: "1 mm" or "0.5-1 mm"."""
+    tolerances = sorted({r.tolerance for r in cfg.recipes.values()})
+    if not tolerances:
+        return "no recipes"
+    low, high = tolerances[0], tolerances[-1]
+    return f"{low:g} mm" if low == high else f"{low:g}-{high:g} mm"
+
+
+def fault_text(code: int) -> str:
+    """A fault code as a person reads it: "ROBOT_ERROR (5)"."""
+    try:
+        return f"{FaultCode(code).name} ({code})"
+    except ValueError:
+        return f"unknown fault code {code}"
+
+
+def state_text(state: int) -> str:
+    """A state register value as a person reads it: "Fault (9)"."""
+    try:
+        return f"{State(state).name} ({state})"
+    except ValueError:
+        return f"unknown state {state}"
 
 
 def point_at(base: CellConfig, plc_port: int, robot_port: int, mocap_port: int) -> CellConfig:
@@ -158,8 +190,8 @@ class Operator:
                 return block
             if time.monotonic() > deadline:
                 raise TimeoutError(f"{what} not seen within {timeout:g} s (PLC sees state "
-                                   f"{block.state}, status {block.status}, fault "
-                                   f"{block.fault_code})")
+                                   f"{state_text(block.state)}, status {block.status:#04x}, "
+                                   f"fault {fault_text(block.fault_code)})")
             await asyncio.sleep(0.005)
 
     async def in_state(self, *wanted: State, timeout: float = STEP_TIMEOUT) -> StatusBlock:
@@ -198,7 +230,7 @@ class Operator:
             "calibration", timeout)
         scene.rod_visible = False
         if block.state == State.Fault:
-            raise RuntimeError(f"calibration failed: fault {block.fault_code}")
+            raise RuntimeError(f"calibration failed: fault {fault_text(block.fault_code)}")
         self._say("calibration", "done, CALIBRATED")
         return block
 
@@ -241,23 +273,24 @@ class Operator:
                 return await self._fault_path(report, what, fault, moves_before, t_start)
             block = await self.in_state(State.Moving, State.AwaitingWeld, State.Fault)
             if block.state == State.Fault:
-                raise RuntimeError(f"fault {block.fault_code} after START")
+                raise RuntimeError(f"fault {fault_text(block.fault_code)} after START")
             moves = self.sims.motions()[moves_before:]
             report.motion = parse_move(moves[0]) if moves else None
             self._say(what, f"measured, MOVE TRANS({_oat_text(report.motion)})")
             block = await self.in_state(State.AwaitingWeld, State.Fault)
             if block.state == State.Fault:
-                raise RuntimeError(f"fault {block.fault_code} while moving")
+                raise RuntimeError(f"fault {fault_text(block.fault_code)} while moving")
             report.error_mm, report.error_deg = self.ideal_motion(recipe).distance_to(robot.pose)
             self._say(what, f"IN_POSITION, error {report.error_mm:.2f} mm / "
-                      f"{report.error_deg:.3f} deg against the truth; WELD_DONE")
+                      f"{report.error_deg:.3f} deg against the truth (tolerance "
+                      f"{recipe.tolerance:g} mm); WELD_DONE")
             count = block.cycle_count
             await plc.command(Command.WELD_DONE)
             block = await self.until(
                 lambda b: b.state == State.Fault
                 or (b.state == State.Calibrated and b.cycle_count != count), "back home")
             if block.state == State.Fault:
-                raise RuntimeError(f"fault {block.fault_code} on the way home")
+                raise RuntimeError(f"fault {fault_text(block.fault_code)} on the way home")
             report.seconds = time.monotonic() - t_start
             report.ok = True
             self._say(what, f"home, cycle count {block.cycle_count} ({report.seconds:.2f} s)")
@@ -283,8 +316,10 @@ class Operator:
         report.motion = parse_move(moves[0]) if moves else None
         stops = [t for t, line in robot.received if line.startswith("STOP ") and t > t_start]
         stopped = not robot.moving and bool(stops)
-        self._say(what, f"FAULT: state {block.state}, fault code {block.fault_code}, robot "
-                  f"{'stopped (STOP sent)' if stopped else 'NOT stopped'}"
+        said = robot_error_text(robot.sent, t_start)
+        self._say(what, f"FAULT: state {state_text(block.state)}, fault "
+                  f"{fault_text(block.fault_code)}{f', robot said {said}' if said else ''}; "
+                  f"robot {'stopped (STOP sent)' if stopped else 'NOT stopped'}"
                   f"{'' if moves else ', no MOVE was sent'}")
         robot.clear()
         self.sims.scene.valve_visible = True
@@ -299,10 +334,18 @@ class Operator:
         report.ok = (report.fault_code == expected and block.state == State.Calibrated
                      and home_error < 1.0 and (stopped or not moves))
         report.note = f"{description}: recovered" if report.ok else f"{description}: " \
-            f"expected fault {expected}, got {report.fault_code}, now state {block.state}"
-        self._say(what, f"recovered: state {block.state}, robot home "
+            f"expected fault {fault_text(expected)}, got {fault_text(report.fault_code)}, " \
+            f"now state {state_text(block.state)}"
+        self._say(what, f"recovered: state {state_text(block.state)}, robot home "
                   f"({home_error:.2f} mm off)" if report.ok else f"NOT recovered: {report.note}")
         return report
+
+
+def robot_error_text(sent: list[tuple[float, str]], since: float) -> str:
+    """The robot's own reason of its last ERR since `since`: "ERR 17 joint 3 soft limit"
+    (the line `ERR SEQ CODE TEXT` without its sequence number), or ""."""
+    errors = [line.split(" ", 2) for t, line in sent if t >= since and line.startswith("ERR ")]
+    return f"ERR {errors[-1][2]}" if errors and len(errors[-1]) == 3 else ""
 
 
 def _oat_text(oat: Oat | None) -> str:
@@ -318,7 +361,7 @@ def summary_table(reports: list[CycleReport]) -> list[str]:
         err_deg = "-" if r.error_deg is None else f"{r.error_deg:.3f}"
         secs = "-" if r.seconds is None else f"{r.seconds:.2f}"
         if r.injected:
-            result = f"fault {r.fault_code} injected ({r.injected}), " + (
+            result = f"fault {fault_text(r.fault_code)} injected ({r.injected}), " + (
                 "recovered" if r.ok else "NOT as expected")
         else:
             result = "ok" if r.ok else f"FAILED: {r.note}"

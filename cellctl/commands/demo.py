@@ -1,24 +1,36 @@
 """`cellctl demo`: the whole cell simulated on this machine, a calibration and N cycles.
 
 PLC, robot and motion-capture simulators start on loopback (free ports), the controller
-runs on examples/cell.toml pointed at them, and the simulated PLC drives it as an
-operator would. Each phase prints one line; a table closes the run with, per cycle, the
-motion sent, the positioning error against the simulated truth and the cycle time.
-`--fault` takes one cycle down the fault path and back (RESET). Exit 1 when a cycle fails.
+runs on the reference cell (examples/cell.toml, shipped in the package) pointed at them,
+and the simulated PLC drives it as an operator would. Each phase prints one line; a
+table closes the run with, per cycle, the motion sent, the positioning error against the
+simulated truth and the cycle time. `--fault` takes one cycle down the fault path and
+back (RESET). Exit 1 when a cycle fails; Ctrl-C or SIGTERM stop it cleanly (the
+recording is closed) with exit 130 or 143.
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import os
+import signal
+import sys
 import tempfile
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
-from cellctl.config import example_config_path, load_config
-from cellctl.demo import FAULTS, CycleReport, FaultKind, sim_cell, summary_table
+from cellctl.config import load_config
+from cellctl.demo import (
+    FAULTS,
+    CycleReport,
+    FaultKind,
+    reference_config_path,
+    sim_cell,
+    summary_table,
+    tolerance_text,
+)
 from cellctl.logs import configure_logging
 from cellctl.runtime import stamp
 
@@ -32,45 +44,88 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="casting poses and marker noise")
 
 
-def run(args: Any) -> int:
+def _logs_problem(logs: Path) -> str | None:
+    """Why `--logs` cannot hold the demo's recording and log, or None when it can."""
+    if logs.exists() and not logs.is_dir():
+        return f"--logs {logs} is a file: give a directory (it is created if missing)"
+    try:
+        logs.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        return f"--logs {logs}: cannot create the directory ({err.strerror or err})"
+    if not os.access(logs, os.W_OK | os.X_OK):
+        return f"--logs {logs}: the directory is not writable: give another one"
+    return None
+
+
+def run(args: argparse.Namespace) -> int:
     if args.cycles < 1:
-        print("cellctl demo: --cycles must be at least 1")
+        print(f"cellctl demo: --cycles must be at least 1, got {args.cycles}", file=sys.stderr)
+        return 2
+    problem = _logs_problem(args.logs)
+    if problem:
+        print(f"cellctl demo: {problem}", file=sys.stderr)
         return 2
     return asyncio.run(demo(args.cycles, args.logs, args.fault, args.seed))
 
 
 async def demo(cycles: int, logs: Path, fault: FaultKind | None, seed: int) -> int:
-    logs.mkdir(parents=True, exist_ok=True)
+    """Run the demo; Ctrl-C or SIGTERM stops it cleanly (the controller closes its
+    recording with a footer) and the exit code is 128 + the signal number."""
     log_file = logs / f"demo-{stamp()}.log"
     reports: list[CycleReport] = []
     recording = None
+    loop = asyncio.get_running_loop()
+    task = asyncio.current_task()
+    assert task is not None
+    stopped_by: list[signal.Signals] = []
+
+    def stop(sig: signal.Signals) -> None:
+        if not stopped_by:
+            stopped_by.append(sig)
+            task.cancel()
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, stop, sig)
     with log_file.open("w", encoding="utf-8") as stream, \
             tempfile.TemporaryDirectory(prefix="cellctl-demo-") as state:
         configure_logging("info", json=True, stream=stream)
-        base = load_config(example_config_path(), log_warnings=False)
+        base = load_config(reference_config_path(), log_warnings=False)
         fault_at = min(2, cycles) if fault else 0
         try:
             async with sim_cell(base, state_dir=Path(state), log_dir=logs, seed=seed) as cell:
                 recording = cell.runtime.recording
                 sims = cell.sims
                 print(f"cell up: PLC sim :{sims.plc.port}, robot sim :{sims.robot.port}, "
-                      f"mocap sim :{sims.mocap.port}; recording to {recording}")
+                      f"mocap sim :{sims.mocap.port}; recording to {recording}", flush=True)
                 await cell.operator.calibrate()
                 codes = sorted(cell.cfg.recipes)
                 for n in range(1, cycles + 1):
                     code = int(cell.operator.rng.choice(codes))
                     reports.append(await cell.operator.cycle(
                         n, cycles, code, fault if n == fault_at else None))
+        except asyncio.CancelledError:
+            if not stopped_by:
+                raise
+            task.uncancel()
         except (TimeoutError, RuntimeError, OSError) as err:
-            print(f"demo stopped: {err}")
+            print(f"cellctl demo: stopped: {err}", file=sys.stderr)
+        finally:
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                loop.remove_signal_handler(sig)
     print()
     for line in summary_table(reports):
         print(line)
     ok = len(reports) == cycles and all(r.ok for r in reports)
     errors = [r.error_mm for r in reports if r.error_mm is not None]
     if errors:
-        print(f"positioning error: mean {np.mean(errors):.2f} mm, max {max(errors):.2f} mm")
+        print(f"positioning error: mean {np.mean(errors):.2f} mm, max {max(errors):.2f} mm "
+              f"(the recipes' tolerance: {tolerance_text(base)})")
     print(f"recording: {recording} (cellctl info / cellctl replay read it); "
           f"log: {log_file}")
+    if stopped_by:
+        sig = stopped_by[0]
+        print(f"cellctl demo: stopped by {sig.name} after {len(reports)} of {cycles} cycles; "
+              f"the recording is closed", file=sys.stderr)
+        return 128 + int(sig)
     print("demo OK" if ok else "demo FAILED")
     return 0 if ok else 1
