@@ -26,6 +26,7 @@ import numpy as np
 import structlog
 from pydantic import (
     BaseModel,
+    BeforeValidator,
     ConfigDict,
     Field,
     PrivateAttr,
@@ -37,8 +38,16 @@ from pydantic import (
 from cellctl.layout import layout_symmetries, relabelling_text, spread_ratio
 from cellctl.recipes_csv import CSV_COLUMNS as CSV_COLUMNS
 from cellctl.recipes_csv import csv_column, read_recipes_csv
+from cellctl.registration import register
 
-Vec3 = tuple[float, float, float]
+
+def _list_as_tuple(value: Any) -> Any:
+    """TOML and JSON have arrays, not tuples: take a list where a tuple is expected."""
+    return tuple(value) if isinstance(value, list) else value
+
+
+Vec3 = Annotated[tuple[float, float, float], BeforeValidator(_list_as_tuple)]
+Range = Annotated[tuple[float, float], BeforeValidator(_list_as_tuple)]
 PositiveSeconds = Annotated[float, Field(gt=0)]
 
 #: Two markers of a model closer than this (mm) are the same point typed twice.
@@ -58,7 +67,9 @@ class ConfigError(Exception):
 
 
 class _Model(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+    # strict: a value of the wrong type is refused, never coerced ("5020" is not a port,
+    # true is not unit 1); an integer is still taken where a number is expected
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False, strict=True)
 
 
 def _check_reconnect(lo: float, hi: float) -> None:
@@ -260,9 +271,9 @@ class ToolConfig(_Model):
 class Limits(_Model):
     """Soft limits on the solved motion T_R0R* (relative to home, mm and degrees)."""
 
-    x: tuple[float, float] = (-1000.0, 1000.0)
-    y: tuple[float, float] = (-1000.0, 1000.0)
-    z: tuple[float, float] = (-1000.0, 200.0)
+    x: Range = (-1000.0, 1000.0)
+    y: Range = (-1000.0, 1000.0)
+    z: Range = (-1000.0, 200.0)
     max_translation: Annotated[float, Field(gt=0)] = 1200.0
     #: total rotation angle of the motion; 180 lets the plate follow any casting yaw
     max_rotation_deg: Annotated[float, Field(gt=0, le=180)] = 180.0
@@ -481,6 +492,33 @@ def _short(value: object) -> str:
     return text if len(text) <= 60 else text[:57] + "..."
 
 
+#: pydantic's error types of a value of the wrong type
+_TYPE_ERRORS = {"int_type", "int_from_float", "float_type", "string_type", "bool_type",
+                "tuple_type", "list_type", "dict_type", "model_type"}
+
+
+def _toml_value(value: object) -> str:
+    """A value as TOML writes it, with its type: `'5020', a string`, `true, a boolean`."""
+    if isinstance(value, bool):
+        return f"{str(value).lower()}, a boolean"
+    if isinstance(value, str):
+        hint = ": write the number without quotes" if _is_number(value) else ""
+        return f"{value!r}, a string{hint}"
+    if isinstance(value, int | float):
+        return f"{value!r}, a number"
+    if isinstance(value, list | tuple):
+        return f"{_short(list(value))}, an array"
+    return _short(value)
+
+
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
 def _format_errors(
     err: ValidationError, root: type[BaseModel] = CellConfig, prefix: str = ""
 ) -> list[str]:
@@ -502,9 +540,19 @@ def _format_errors(
                 text += f"; expected one of: {', '.join(allowed)}"
             problems.append(f"{where}: {text}")
             continue
-        msg = e["msg"].removeprefix("Value error, ")
         value = e.get("input")
-        got = "" if isinstance(value, dict) or e["type"] == "missing" else f" (got {_short(value)})"
+        msg = e["msg"].removeprefix("Value error, ")
+        if e["type"] == "model_type":  # "a valid dictionary or instance of PlcConfig"
+            msg = "Input should be a table"
+        if e["type"] in _TYPE_ERRORS:
+            problems.append(f"{where}: {msg} (got {_toml_value(value)})")
+            continue
+        if e["type"] in ("too_long", "too_short") and isinstance(value, tuple | list):
+            size = e.get("ctx", {}).get("max_length" if e["type"] == "too_long" else "min_length")
+            problems.append(f"{where}: expected an array of {size}, got {_toml_value(value)}")
+            continue
+        said = isinstance(value, dict) or e["type"] == "missing" or "got " in msg
+        got = "" if said else f" (got {_short(value)})"
         problems.append(f"{where}: {msg}{got}")
     return problems
 
@@ -652,6 +700,41 @@ def example_config_path() -> Path:
 # --- layout ambiguity ---------------------------------------------------------------
 
 
+def _labelling_tolerance(config: CellConfig, where: str, model: MarkerModel) -> float:
+    extra = 0.0
+    if where != "calibration.rod":
+        extra = next(r.tolerance for r in config.recipes.values() if r.markers is model)
+    return config.solver.labelling_tolerance(extra)
+
+
+def layout_errors(config: CellConfig) -> list[str]:
+    """Marker layouts the up prior cannot label (check-config refuses them).
+
+    A relabelling that keeps every distance and turns the body's z axis by less than
+    `solver.max_tilt_deg` (an equilateral triangle turned 120 deg about its normal)
+    leaves two poses that both pass the prior: every cycle would be refused as ambiguous.
+    A mirror swap of a flat layout turns z upside down, so the prior resolves it.
+    """
+    errors = []
+    for where, model in config.marker_models():
+        points = model.points()
+        index = {label: i for i, label in enumerate(model.labels)}
+        unresolved = []
+        for mapping in layout_symmetries(model, _labelling_tolerance(config, where, model)):
+            order = [index[mapping.get(label, label)] for label in model.labels]
+            pose, _ = register(points, points[order])
+            tilt = math.degrees(math.acos(max(-1.0, min(1.0, float(pose.rotation[2, 2])))))
+            if tilt < config.solver.max_tilt_deg:
+                unresolved.append(f"{relabelling_text(mapping)} tilts z by {tilt:.0f} deg")
+        if unresolved:
+            errors.append(
+                f"{where}: marker layout cannot be labelled: relabellings keep every distance "
+                f"without turning the body over ({'; '.join(unresolved)}), so the up prior "
+                "solver.up_axis cannot tell them apart and every cycle would be refused as "
+                "ambiguous; move one marker to make the layout scalene")
+    return errors
+
+
 def layout_warnings(config: CellConfig) -> list[str]:
     """Marker layouts whose labels distances alone cannot tell apart (SOLVER_NOTES.md).
 
@@ -660,10 +743,7 @@ def layout_warnings(config: CellConfig) -> list[str]:
     """
     warnings = []
     for where, model in config.marker_models():
-        extra = 0.0
-        if where != "calibration.rod":
-            extra = next(r.tolerance for r in config.recipes.values() if r.markers is model)
-        tol = config.solver.labelling_tolerance(extra)
+        tol = _labelling_tolerance(config, where, model)
         symmetries = layout_symmetries(model, tol)
         if symmetries:
             swaps = "; ".join(relabelling_text(s) for s in symmetries)

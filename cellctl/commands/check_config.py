@@ -1,15 +1,17 @@
 """`cellctl check-config FILE`: validate a cell config and print what it describes.
 
-Meant for the integrator before a config goes near a robot: exit 0 when valid (warnings
-are printed, they do not fail it), 2 with every problem when not.
+Meant for the integrator before a config goes near a robot: exit 0 when valid (warnings,
+such as a cell without recipes, are printed and do not fail it), 2 with every problem
+when not, a marker layout the up prior cannot label included.
 """
 
 from __future__ import annotations
 
 import argparse
+import sys
 
 from cellctl.commands import load_config_or_explain
-from cellctl.config import CellConfig, layout_warnings
+from cellctl.config import CellConfig, layout_errors, layout_warnings
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -74,8 +76,17 @@ def run(args: argparse.Namespace) -> int:
     cfg = load_config_or_explain(args.file)
     if cfg is None:
         return 2
+    errors = layout_errors(cfg)
+    if errors:
+        print(f"{args.file}: INVALID", file=sys.stderr)
+        for error in errors:
+            print(f"  {error}", file=sys.stderr)
+        return 2
     print("\n".join(summary(cfg)))
     warnings = layout_warnings(cfg)
+    if not cfg.recipes:
+        warnings.insert(0, "recipes: none configured, so no cycle can run (every START is "
+                        "refused as UNKNOWN_RECIPE): add [[recipes]] or recipes_csv")
     print(f"warnings: {len(warnings)}")
     for w in warnings:
         print(f"  - {w}")

@@ -285,7 +285,7 @@ def add_cli(parser: argparse.ArgumentParser) -> None:
 def _scene_from_args(args: argparse.Namespace) -> Scene:
     rod, valve = CalibrationConfig().rod, DEFAULT_VALVE
     if args.config:
-        cfg = load_config(args.config)
+        cfg = load_config(args.config, log_warnings=False)  # check-config and run warn
         rod = cfg.calibration.rod
         if args.recipe is not None:
             recipe = cfg.recipe(args.recipe)

@@ -301,7 +301,8 @@ def add_cli(parser: argparse.ArgumentParser) -> None:
 
 
 def _sim_from_args(args: argparse.Namespace) -> PlcSim:
-    cfg = load_config(args.config).plc if args.config else PlcConfig(port=5020)
+    # the layout warnings are check-config's and the controller's to log, once
+    cfg = load_config(args.config, log_warnings=False).plc if args.config else PlcConfig(port=5020)
     return PlcSim(
         host=args.host or "127.0.0.1",
         port=cfg.port if args.port is None else args.port,
