@@ -30,6 +30,7 @@ from pydantic import (
     ConfigDict,
     Field,
     PrivateAttr,
+    Strict,
     ValidationError,
     field_validator,
     model_validator,
@@ -366,7 +367,8 @@ class CellConfig(_Model):
     tool: ToolConfig = ToolConfig()
     limits: Limits = Limits()
     recording: RecordingConfig = RecordingConfig()
-    recipes: dict[int, Recipe] = Field(default_factory=dict)
+    #: keyed by code; the keys of a TOML or JSON table are strings, so "101" is taken here
+    recipes: dict[Annotated[int, Strict(False)], Recipe] = Field(default_factory=dict)
     _source: ConfigSource | None = PrivateAttr(None)
 
     @model_validator(mode="after")

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from datetime import datetime
 from pathlib import Path
@@ -59,11 +60,26 @@ def describe(info: FileInfo) -> list[str]:
     return lines
 
 
+def _unreadable(path: Path) -> str | None:
+    """Why `path` is not a file info can read, or None."""
+    if path.is_dir():
+        return (f"{path}: is a directory: name the recordings in it ({path}/*.mcap), or "
+                f"audit them all with cellctl replay {path}")
+    if not path.exists():
+        return f"{path}: no such file"
+    if not os.access(path, os.R_OK):
+        return f"{path}: cannot read it (permission denied)"
+    return None
+
+
 def run(args: argparse.Namespace) -> int:
     status = 0
     for path in args.files:
-        if not path.is_file():
-            print(f"{path}: no such file", file=sys.stderr)
+        problem = _unreadable(path)
+        if problem:
+            print(f"cellctl info: {problem}", file=sys.stderr)
+            if args.json:
+                print(json.dumps({"path": str(path), "error": problem}))
             status = 1
             continue
         info = file_info(path, scan=args.scan)

@@ -13,6 +13,8 @@ import sys
 from pathlib import Path
 
 from cellctl.record import schemas
+from cellctl.record.info import file_info
+from cellctl.record.reader import MAGIC
 from cellctl.record.recover import recover
 
 
@@ -23,20 +25,39 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     if args.source.resolve() == args.target.resolve():
-        print("recover: the copy must be a different file", file=sys.stderr)
+        print("cellctl recover: the copy must be a different file from the source",
+              file=sys.stderr)
         return 1
-    if not args.source.is_file():
-        print(f"recover: {args.source}: no such file", file=sys.stderr)
+    if args.source.is_dir() or not args.source.exists():
+        what = "is a directory: name one recording" if args.source.is_dir() else "no such file"
+        print(f"cellctl recover: {args.source}: {what}", file=sys.stderr)
         return 1
+    if args.target.is_dir():
+        print(f"cellctl recover: {args.target}: is a directory: give the new file's name",
+              file=sys.stderr)
+        return 1
+    with args.source.open("rb") as stream:
+        if stream.read(len(MAGIC)) != MAGIC:
+            print(f"cellctl recover: {args.source}: not an MCAP recording (it does not start "
+                  "with the MCAP magic): nothing to recover", file=sys.stderr)
+            return 1
+    indexed = file_info(args.source)  # what the source's own index says it held, if any
     try:
         report = recover(args.source, args.target)
     except OSError as err:
-        print(f"recover: {err}", file=sys.stderr)
+        where = f"{err.filename}: " if err.filename else ""
+        print(f"cellctl recover: {where}{err.strerror or err}", file=sys.stderr)
         return 1
-    lost = report.size - report.bytes_read
-    print(f"{args.target}: {report.messages} messages, "
-          f"{report.topics.get(schemas.CYCLE, 0)} cycle summaries recovered; "
-          f"{report.bytes_read} of {report.size} bytes read ({lost} lost)")
+    lost_bytes = report.size - report.bytes_read
+    messages = f"{report.messages} messages"
+    if indexed.indexed and indexed.messages > report.messages:
+        messages += (f" of the {indexed.messages} its index lists "
+                     f"({indexed.messages - report.messages} lost)")
+    elif report.problems:
+        messages += " (the messages in the damaged records below are lost)"
+    print(f"{args.target}: {messages}, {report.topics.get(schemas.CYCLE, 0)} cycle summaries "
+          f"recovered; {report.bytes_read} of {report.size} bytes readable"
+          + (f" ({lost_bytes} bytes not)" if lost_bytes else ""))
     if report.end:
         print(f"  source ends: {report.end}")
     for problem in report.problems:

@@ -9,6 +9,8 @@ cycle does not or any data are unreadable, 2 on bad arguments.
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import sys
 import time
 from datetime import datetime
@@ -68,15 +70,39 @@ def _write(target: Path, text: str) -> None:
         target.write_text(text, encoding="utf-8")
 
 
+def output_problem(option: str, target: Path | None) -> str | None:
+    """Why `--json`/`--csv` cannot be written, found before the audit runs (or None)."""
+    if target is None or str(target) == "-":
+        return None
+    if target.is_dir():
+        return f"{option} {target}: is a directory: give a file name"
+    parent = target.parent if str(target.parent) else Path(".")
+    if not parent.is_dir():
+        return f"{option} {target}: the directory {parent} does not exist"
+    if not os.access(parent, os.W_OK) or (target.exists() and not os.access(target, os.W_OK)):
+        return f"{option} {target}: cannot write there (permission denied)"
+    return None
+
+
+def _error(args: argparse.Namespace, problems: list[str]) -> int:
+    for problem in problems:
+        print(f"cellctl replay: {problem}", file=sys.stderr)
+    if str(args.json) == "-":
+        print(json.dumps({"error": problems[0], "problems": problems}))
+    return 1
+
+
 def run(args: argparse.Namespace) -> int:
+    outputs = [output_problem("--json", args.json), output_problem("--csv", args.csv)]
+    if any(outputs):
+        return _error(args, [p for p in outputs if p])
     paths = expand_paths(args.paths)
-    missing = [p for p in paths if not p.is_file()]
-    if missing or not paths:
-        for p in missing:
-            print(f"replay: {p}: no such file", file=sys.stderr)
-        if not paths:
-            print("replay: no recordings found", file=sys.stderr)
-        return 1
+    missing = [f"{p}: no such file" for p in paths if not p.is_file()]
+    if missing:
+        return _error(args, missing)
+    if not paths:
+        where = ", ".join(str(p) for p in args.paths)
+        return _error(args, [f"no recordings (*.mcap) found in {where}"])
     progress = _Progress() if sys.stderr.isatty() else None
     filters = Filters(since=args.since, until=args.until, valve=args.valve,
                       faults_only=args.faults_only)

@@ -83,9 +83,12 @@ def file_info(path: Path, scan: bool = False) -> FileInfo:
 
 def _from_summary(path: Path) -> FileInfo:
     with open(path, "rb") as stream:
+        if stream.read(len(MAGIC)) != MAGIC:
+            raise ValueError("the file is empty" if not stream.tell() else
+                             "not an MCAP file: it does not start with the MCAP magic")
         stream.seek(-len(MAGIC), io.SEEK_END)
         if stream.read(len(MAGIC)) != MAGIC:
-            raise ValueError("the file does not end with the MCAP magic: it was not closed")
+            raise ValueError("no footer: the recorder did not close the file")
         stream.seek(0)
         reader = SeekingReader(stream)
         summary = reader.get_summary()
@@ -110,7 +113,8 @@ def _from_scan(path: Path, note: str) -> FileInfo:
         pass
     report = reader.report
     info = FileInfo(path, report.size, indexed=False,
-                    scan_note=f"{note}; {'closed' if report.closed else report.end}",
+                    scan_note="; ".join(filter(None, (
+                        note, "closed" if report.closed else report.end))),
                     first_ns=report.first_ns, last_ns=report.last_ns, messages=report.messages,
                     chunks=report.chunks, topics=dict(report.topics),
                     problems=list(report.problems))

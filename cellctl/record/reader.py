@@ -107,11 +107,12 @@ class ReadReport:
             self.problems.append(text)
 
     def describe(self) -> str:
-        state = "closed" if self.closed else f"NOT CLOSED ({self.end})"
+        state = "closed" if self.closed else "NOT CLOSED" + (f" ({self.end})" if self.end else "")
         text = (f"{self.path}: {state}; read {self.bytes_read} of {self.size} bytes, "
                 f"{self.messages} messages, {self.topics.get(schemas.CYCLE, 0)} cycle summaries")
         if self.damaged:
-            text += f"; DAMAGED ({self.problem_count} problems): " + "; ".join(self.problems[:5])
+            count = f"{self.problem_count} problem{'s' if self.problem_count != 1 else ''}"
+            text += f"; DAMAGED ({count}): " + "; ".join(self.problems[:5])
         return text
 
 
@@ -289,7 +290,8 @@ class RecordingReader:
             self.report.data_crc = "ok" if expected == computed else "bad"
         if expected != computed:
             self.report.problem(f"{what} CRC mismatch (recorded {expected:#010x}, computed "
-                                f"{computed:#010x}): bytes outside the chunks changed")
+                                f"{computed:#010x}): bytes of the {what} changed after it "
+                                "was written")
 
     def _take(self, opcode: int, body: bytes) -> None:
         """Take in a top-level record that defines something (the indexes are not needed)."""

@@ -256,7 +256,8 @@ def table(result: ReplayResult) -> str:
 
 def totals(result: ReplayResult) -> list[str]:
     counts = result.counts
-    lines = [f"{len(result.rows)} cycles: " + (", ".join(
+    rows = len(result.rows)
+    lines = [f"{rows} cycle{'s' if rows != 1 else ''}: " + (", ".join(
         f"{counts[v]} {v}" for v in Verdict if counts[v]) or "none")]
     for report in result.files:
         if report.damaged or not report.closed:
