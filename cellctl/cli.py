@@ -99,7 +99,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     words = list(sys.argv[1:] if argv is None else argv)
     try:
         parser = build_parser(words)
-        args = parser.parse_args(words)
+        try:
+            args = parser.parse_args(words)
+        except SystemExit:  # --help, --version, a usage error: argparse's exit
+            sys.stdout.flush()  # here, so that EPIPE is caught below, not at exit
+            raise
         if not getattr(args, "func", None):
             parser.print_help(sys.stderr)
             return EXIT_USAGE

@@ -8,14 +8,39 @@ from pathlib import Path
 from cellctl.config import CellConfig, ConfigError, load_config
 
 
+def recording_problem(path: Path) -> str | None:
+    """Why `path` is not a recording to read (missing, a directory, empty, not MCAP)."""
+    from cellctl.record.reader import MAGIC  # here: check-config and solve need no MCAP
+
+    if path.is_dir():
+        return f"{path}: is a directory: name a recording in it"
+    if not path.exists():
+        return f"{path}: no such file"
+    try:
+        with path.open("rb") as stream:
+            head = stream.read(len(MAGIC))
+    except OSError as err:
+        return f"{path}: cannot read it ({err.strerror or err})"
+    if not head:
+        return f"{path}: is empty: not a recording (a recorder killed before it wrote?)"
+    if head != MAGIC:
+        return f"{path}: not an MCAP recording (it does not start with the MCAP magic)"
+    return None
+
+
 def load_config_or_explain(
     path: str | Path, headline: str = "{path}: INVALID", log_warnings: bool = False
 ) -> CellConfig | None:
-    """The config, or None after printing to stderr what is wrong and where (exit 2)."""
+    """The config, or None after printing to stderr what is wrong and where (exit 2):
+    one line for one problem, else the headline and a line per problem."""
     try:
         return load_config(path, log_warnings=log_warnings)
     except ConfigError as err:
-        print(headline.format(path=err.path), file=sys.stderr)
+        head = headline.format(path=err.path)
+        if len(err.problems) == 1:
+            print(f"{head.rstrip(':')}: {err.problems[0]}", file=sys.stderr)
+            return None
+        print(head, file=sys.stderr)
         for problem in err.problems:
             print(f"  {problem}", file=sys.stderr)
         return None

@@ -9,11 +9,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 from datetime import datetime
 from pathlib import Path
 
+from cellctl.commands import recording_problem
 from cellctl.record.info import FileInfo, file_info
 
 
@@ -60,22 +60,13 @@ def describe(info: FileInfo) -> list[str]:
     return lines
 
 
-def _unreadable(path: Path) -> str | None:
-    """Why `path` is not a file info can read, or None."""
-    if path.is_dir():
-        return (f"{path}: is a directory: name the recordings in it ({path}/*.mcap), or "
-                f"audit them all with cellctl replay {path}")
-    if not path.exists():
-        return f"{path}: no such file"
-    if not os.access(path, os.R_OK):
-        return f"{path}: cannot read it (permission denied)"
-    return None
-
-
 def run(args: argparse.Namespace) -> int:
     status = 0
     for path in args.files:
-        problem = _unreadable(path)
+        problem = recording_problem(path)
+        if path.is_dir():
+            problem = (f"{path}: is a directory: name the recordings in it ({path}/*.mcap), "
+                       f"or audit them all with cellctl replay {path}")
         if problem:
             print(f"cellctl info: {problem}", file=sys.stderr)
             if args.json:

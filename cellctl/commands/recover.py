@@ -12,9 +12,9 @@ import argparse
 import sys
 from pathlib import Path
 
+from cellctl.commands import recording_problem
 from cellctl.record import schemas
 from cellctl.record.info import file_info
-from cellctl.record.reader import MAGIC
 from cellctl.record.recover import recover
 
 
@@ -28,19 +28,14 @@ def run(args: argparse.Namespace) -> int:
         print("cellctl recover: the copy must be a different file from the source",
               file=sys.stderr)
         return 1
-    if args.source.is_dir() or not args.source.exists():
-        what = "is a directory: name one recording" if args.source.is_dir() else "no such file"
-        print(f"cellctl recover: {args.source}: {what}", file=sys.stderr)
+    problem = recording_problem(args.source)
+    if problem:
+        print(f"cellctl recover: {problem}: nothing to recover", file=sys.stderr)
         return 1
     if args.target.is_dir():
         print(f"cellctl recover: {args.target}: is a directory: give the new file's name",
               file=sys.stderr)
         return 1
-    with args.source.open("rb") as stream:
-        if stream.read(len(MAGIC)) != MAGIC:
-            print(f"cellctl recover: {args.source}: not an MCAP recording (it does not start "
-                  "with the MCAP magic): nothing to recover", file=sys.stderr)
-            return 1
     indexed = file_info(args.source)  # what the source's own index says it held, if any
     try:
         report = recover(args.source, args.target)

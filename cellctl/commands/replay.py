@@ -16,6 +16,7 @@ import time
 from datetime import datetime
 from pathlib import Path
 
+from cellctl.commands import recording_problem
 from cellctl.record.replay import Filters, expand_paths, replay, table, to_csv, to_json, totals
 
 
@@ -96,10 +97,10 @@ def run(args: argparse.Namespace) -> int:
     outputs = [output_problem("--json", args.json), output_problem("--csv", args.csv)]
     if any(outputs):
         return _error(args, [p for p in outputs if p])
+    named = [recording_problem(p) for p in args.paths if not p.is_dir()]
+    if any(named):
+        return _error(args, [p for p in named if p])
     paths = expand_paths(args.paths)
-    missing = [f"{p}: no such file" for p in paths if not p.is_file()]
-    if missing:
-        return _error(args, missing)
     if not paths:
         where = ", ".join(str(p) for p in args.paths)
         return _error(args, [f"no recordings (*.mcap) found in {where}"])
