@@ -1,7 +1,7 @@
 .PROGRAM cc_comm()
   ; ---------------------------------------------------------------------
   ; cellctl robot-side server, PC program (run with PCEXECUTE 1: cc_comm).
-  ; Protocol: CONTRACTS.md section 2. Owns the TCP socket, answers PING,
+  ; Protocol: docs/contracts.md section 2. Owns the TCP socket, answers PING,
   ; WHERE and STOP itself and hands MOVE/HOME to the robot program
   ; cc_motion through global variables. REFERENCE ONLY: never run on a
   ; controller here; see docs/robot/README.md for what is unverified.
