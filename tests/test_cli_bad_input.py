@@ -3,6 +3,7 @@ one line on stderr that names the thing, and never a Python traceback."""
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -119,3 +120,16 @@ def test_one_exit_code_scheme(args: list[str], code: int, tmp_path: Path) -> Non
                           cwd=tmp_path)
     assert done.returncode == code, done.stderr
     assert done.stdout == "" and done.stderr and "Traceback" not in done.stderr
+
+
+@pytest.mark.parametrize("args", [
+    ["solve", "--json", "--config", "/nonexistent.toml", "--markers", "x", "--valve", "1"],
+    ["info", "--json", "/nonexistent.mcap"],
+    ["replay", "/nonexistent.mcap", "--json", "-"],
+])
+def test_json_errors_are_json_too(args: list[str], tmp_path: Path) -> None:
+    done = subprocess.run([*CELLCTL, *args], capture_output=True, text=True, timeout=60,
+                          cwd=tmp_path)
+    assert done.returncode != 0 and "nonexistent" in done.stderr
+    (line,) = done.stdout.splitlines()
+    assert "nonexistent" in json.loads(line)["error"]

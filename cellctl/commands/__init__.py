@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import sys
 from pathlib import Path
 
@@ -29,13 +30,18 @@ def recording_problem(path: Path) -> str | None:
 
 
 def load_config_or_explain(
-    path: str | Path, headline: str = "{path}: INVALID", log_warnings: bool = False
+    path: str | Path, headline: str = "{path}: INVALID", log_warnings: bool = False,
+    json_errors: bool = False,
 ) -> CellConfig | None:
     """The config, or None after printing to stderr what is wrong and where (exit 2):
-    one line for one problem, else the headline and a line per problem."""
+    one line for one problem, else the headline and a line per problem. `json_errors`
+    (a command's --json): the problems also go to stdout as one JSON object."""
     try:
         return load_config(path, log_warnings=log_warnings)
     except ConfigError as err:
+        if json_errors:
+            print(json.dumps({"error": f"{err.path}: invalid cell config", "path": err.path,
+                              "problems": err.problems}))
         head = headline.format(path=err.path)
         if len(err.problems) == 1:
             print(f"{head.rstrip(':')}: {err.problems[0]}", file=sys.stderr)

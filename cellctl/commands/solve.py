@@ -106,7 +106,7 @@ def _report(cfg: CellConfig, valve: int, sol: CycleSolution, limits: str) -> lis
 
 
 def run(args: argparse.Namespace) -> int:
-    cfg = load_config_or_explain(args.config)
+    cfg = load_config_or_explain(args.config, json_errors=args.json)
     if cfg is None:
         return 2
     solution: CycleSolution | None = None
