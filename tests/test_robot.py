@@ -273,7 +273,7 @@ async def test_a_burst_of_garbage_loses_the_robot_and_old_errors_expire(
         await wait_until(lambda: bool(rec.faults))
     assert isinstance(rec.faults[0], RobotLost)
     assert "3 bad lines within 0.3 s" in rec.faults[0].reason
-    bad = [e for e in logs if e["event"] == "robot protocol error"]
+    bad = [e for e in logs if e["event"] == "robot_protocol_error"]
     assert repr(b"\xff\xfe\x00\x81 binary noise") in [e["raw"] for e in bad]
     await asyncio.sleep(0.2)
     assert len(rec.faults) == 1
@@ -564,7 +564,7 @@ async def test_an_absurd_pose_is_a_protocol_error(scripted: Scripted, pose: str)
     with structlog.testing.capture_logs() as logs, pytest.raises(RobotLost, match="to 'WHERE"):
         await client.connect()
     assert client.stats.protocol_errors == 1 and not client.connected
-    [bad] = [e for e in logs if e["event"] == "robot protocol error"]
+    [bad] = [e for e in logs if e["event"] == "robot_protocol_error"]
     assert "beyond" in bad["problem"]
 
 

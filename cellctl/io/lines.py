@@ -104,7 +104,7 @@ class LineLink:
                 # a handler bug ends the link the same way on TCP and serial (asyncio would
                 # close a TCP transport anyway; a serial reader would go on minus this chunk)
                 shown = repr(raw[:LOGGED_BYTES])
-                log.exception("line handler failed", link=self.description, raw=shown)
+                log.exception("line_handler_failed", link=self.description, raw=shown)
                 self._lost(f"{self.description}: line handler failed: {err!r}")
                 return
 

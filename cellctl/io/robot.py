@@ -204,7 +204,7 @@ class RobotClient:
         self._ready = True
         self.backoff.reset()
         self._ping_task = asyncio.create_task(self._ping_loop(), name="robot-ping")
-        log.info("robot connected", endpoint=self.endpoint, pose=[round(v, 3) for v in pose])
+        log.info("robot_connected", endpoint=self.endpoint, pose=[round(v, 3) for v in pose])
 
     async def close(self) -> None:
         """Close on purpose: pending futures fail with RobotLost, on_fault is not called."""
@@ -249,7 +249,7 @@ class RobotClient:
         limit = distance / speed * self.cfg.motion_factor + self.cfg.motion_margin
         if not limit <= self.cfg.max_motion_time:
             log.warning(
-                "robot motion limit capped",
+                "robot_motion_limit_capped",
                 verb=verb,
                 distance_mm=round(distance, 3),
                 limit_s=limit,
@@ -308,7 +308,7 @@ class RobotClient:
         if req is None or req.done is None:
             return
         reason = f"{req.line!r}: no DONE within its time limit of {limit:.2f} s"
-        log.error("robot motion timed out", seq=seq, limit_s=round(limit, 3))
+        log.error("robot_motion_timed_out", seq=seq, limit_s=round(limit, 3))
         _fail(req.reply, RobotTimeout(reason))
         _fail(req.done, RobotTimeout(reason))
 
@@ -338,7 +338,7 @@ class RobotClient:
         recent = len(self._error_times)
         shown = repr(raw[:LOGGED_BYTES]) + ("..." if len(raw) > LOGGED_BYTES else "")
         log.warning(
-            "robot protocol error", problem=problem, raw=shown, length=len(raw), recent=recent
+            "robot_protocol_error", problem=problem, raw=shown, length=len(raw), recent=recent
         )
         if recent >= self.cfg.max_protocol_errors:
             self._lose(f"{recent} bad lines within {window:g} s, last {shown}: {problem}")
@@ -399,7 +399,7 @@ class RobotClient:
             if other.done is None or other.seq > req.seq:
                 continue
             self._retire(other.seq)
-            log.warning("robot motion discarded by STOP", seq=other.seq, stop_seq=req.seq)
+            log.warning("robot_motion_discarded_by_stop", seq=other.seq, stop_seq=req.seq)
             stopped = RobotStopped(f"{other.line!r} discarded by STOP {req.seq}")
             _fail(other.reply, stopped)
             _fail(other.done, stopped)
@@ -417,7 +417,7 @@ class RobotClient:
         self._retire(seq)
         reason = f"robot refused {req.line!r}: ERR {robot_code} {message}"
         fault = RobotError(reason, robot_code, message)
-        log.error("robot error", seq=seq, robot_code=robot_code, text=message, command=req.line)
+        log.error("robot_error", seq=seq, robot_code=robot_code, text=message, command=req.line)
         _fail(req.reply, fault)
         if req.done is not None:
             _fail(req.done, fault)
@@ -461,7 +461,7 @@ class RobotClient:
 
     def _late(self, verb: str, seq: int) -> None:
         self.stats.late_replies += 1
-        log.info("robot late reply ignored", verb=verb, seq=seq)
+        log.info("robot_late_reply_ignored", verb=verb, seq=seq)
 
     # ---------------------------------------------------------------- loss
 
@@ -472,7 +472,7 @@ class RobotClient:
         was_ready, self._ready = self._ready, False
         fault = RobotLost(f"{self.endpoint}: {reason}")
         self.stats.losses += 1
-        log.error("robot lost", endpoint=self.endpoint, reason=reason)
+        log.error("robot_lost", endpoint=self.endpoint, reason=reason)
         self._drop_link(fault, courtesy_stop=True)
         if self._ping_task is not None and self._ping_task is not asyncio.current_task():
             self._ping_task.cancel()
@@ -481,7 +481,7 @@ class RobotClient:
             try:
                 self._on_fault(fault)
             except Exception:
-                log.exception("robot on_fault callback failed")
+                log.exception("robot_on_fault_callback_failed")
 
     def _drop_link(self, fault: RobotLost, courtesy_stop: bool) -> None:
         link, self._link = self._link, None
@@ -515,7 +515,7 @@ class RobotClient:
         try:
             self._on_line(direction, line)
         except Exception:
-            log.exception("robot on_line callback failed", direction=direction)
+            log.exception("robot_on_line_callback_failed", direction=direction)
 
 
 def _fail(fut: asyncio.Future[Any], exc: BaseException) -> None:

@@ -267,7 +267,7 @@ class Recorder:
         self._wake.set()
         thread.join(timeout)
         if thread.is_alive():
-            log.error("recorder did not finish in time: the file has no footer",
+            log.error("recorder_finish_timed_out_no_footer",
                       path=str(self.path), timeout=timeout, queued=len(self._queue))
 
     def drain(self, timeout: float = 5.0) -> bool:
@@ -314,7 +314,7 @@ class Recorder:
                 self._drop_logged = now
         if due:
             with contextlib.suppress(Exception):  # a broken log must not reach the caller
-                log.warning("recorder dropped an event", topic=topic, dropped_total=dropped,
+                log.warning("recorder_event_dropped", topic=topic, dropped_total=dropped,
                             reason="closed" if self._closed else "queue full")
 
     def set_calibration(self, calibration: dict[str, Any], *, t_ns: int | None = None) -> None:
@@ -420,7 +420,7 @@ class Recorder:
         except Exception:
             self.stats.errors += 1
             with contextlib.suppress(Exception):
-                log.exception("recorder step failed", step=step.__name__)
+                log.exception("recorder_step_failed", step=step.__name__)
 
     def _handle(self, item: Item) -> None:
         topic, t_ns, payload = item
@@ -524,7 +524,7 @@ class Recorder:
         self.stats.files += 1
         self.stats.written += 1  # the "recording opened" line
         _fsync_dir(self._log_dir)
-        log.info("recording to", path=str(path), file_index=self._file_index)
+        log.info("recording_started", path=str(path), file_index=self._file_index)
         if self._metadata.calibration is not None:
             frames = foxglove.calibration_frames(self._metadata.calibration)
             if frames:
@@ -541,7 +541,7 @@ class Recorder:
             f.close()
         except OSError as err:
             self.stats.errors += 1
-            log.error("recording could not be finished", path=str(f.path), error=str(err))
+            log.error("recording_finish_failed", path=str(f.path), error=str(err))
 
     def _reopen(self) -> bool:
         if time.monotonic() < self._retry_open:
@@ -551,14 +551,14 @@ class Recorder:
         except OSError as err:
             self._retry_open = time.monotonic() + _RETRY_OPEN_SECONDS
             self.stats.errors += 1
-            log.error("cannot open a recording file", log_dir=str(self._log_dir),
+            log.error("recording_open_failed", log_dir=str(self._log_dir),
                       error=str(err))
             return False
         return True
 
     def _write_failed(self, err: OSError) -> None:
         self.stats.errors += 1
-        log.error("recording write failed: starting a new file", path=str(self.path),
+        log.error("recording_write_failed_new_file", path=str(self.path),
                   error=str(err))
         f, self._file = self._file, None
         if f is not None:
@@ -582,9 +582,9 @@ class Recorder:
         for old in doomed:
             try:
                 old.unlink()
-                log.info("recording deleted (retention)", path=str(old))
+                log.info("recording_deleted_retention", path=str(old))
             except OSError as err:
-                log.warning("cannot delete an old recording", path=str(old), error=str(err))
+                log.warning("recording_delete_failed", path=str(old), error=str(err))
 
 
 def _size(path: Path) -> int:

@@ -137,7 +137,7 @@ class RobotSim:
         loop = asyncio.get_running_loop()
         self._server = await loop.create_server(self._tcp_session, self.host, self.port)
         self.port = self._server.sockets[0].getsockname()[1]
-        log.info("robot sim listening", host=self.host, port=self.port)
+        log.info("robot_sim_listening", host=self.host, port=self.port)
 
     async def start_serial(self, path: str | None = None, baudrate: int = 9600) -> str:
         """Serve on serial device `path`, or on a new pty when None; returns the path."""
@@ -151,7 +151,7 @@ class RobotSim:
         else:
             session.link = open_serial(path, baudrate, session)
         self._sessions.add(session)
-        log.info("robot sim on serial", path=path)
+        log.info("robot_sim_serial", path=path)
         return path
 
     async def stop(self) -> None:
@@ -191,7 +191,7 @@ class RobotSim:
     ) -> None:
         """Misbehave: see SimFault. `code`/`text`/`ack` for ERR, `count` for GARBAGE."""
         fault = SimFault(fault)
-        log.info("robot sim fault injected", fault=fault.value)
+        log.info("robot_sim_fault_injected", fault=fault.value)
         if fault is SimFault.ERR:
             self._err = (code, text, ack)
         elif fault is SimFault.HANG:
@@ -230,7 +230,7 @@ class RobotSim:
     def _session_lost(self, session: _Session, reason: str) -> None:
         self._sessions.discard(session)
         if self._motion is not None and self._motion.session is session:
-            log.warning("robot sim client lost during motion: holding", reason=reason)
+            log.warning("robot_sim_client_lost_holding", reason=reason)
             self._halt()
 
     def _command(self, session: _Session, raw: bytes) -> None:
@@ -238,7 +238,7 @@ class RobotSim:
         self.received.append((time.monotonic(), text))
         fields = text.split()
         if len(fields) < 2 or not fields[1].isdigit():
-            log.warning("robot sim bad line", raw=repr(raw))
+            log.warning("robot_sim_bad_line", raw=repr(raw))
             return
         verb, seq = fields[0], fields[1]
         if verb == "PING":
