@@ -2,7 +2,7 @@
 
 Pure: parses and validates, knows no I/O beyond reading the files it is given
 (the TOML file and the recipe CSV it names). Every default is the contract's
-(../shared/CONTRACTS.md). Units: mm and degrees, seconds for times. Unknown keys
+(docs/contracts.md). Units: mm and degrees, seconds for times. Unknown keys
 are errors (a typo must not silently fall back to a default next to a robot).
 Below it: cellctl.recipes_csv reads CSV cells, cellctl.layout the marker geometry.
 The reference for integrators is docs/config.md.
@@ -147,7 +147,7 @@ class PlcConfig(_Model):
                 f"watchdog ({self.watchdog} s) must be longer than poll_period "
                 f"({self.poll_period} s)"
             )
-        # command block: 4 registers, status block: 12 registers (CONTRACTS.md section 1)
+        # command block: 4 registers, status block: 12 registers (docs/contracts.md section 1)
         if self.command_base < self.status_base + 12 and self.status_base < self.command_base + 4:
             raise ValueError(
                 f"command block {self.command_base}-{self.command_base + 3} overlaps status "
@@ -386,7 +386,7 @@ class CellConfig(_Model):
                     f"solver.collinear_ratio {self.solver.collinear_ratio})"
                 )
         if self.solver.method == "paper":
-            # the paper's constructions name their markers (SOLVER_NOTES.md, "The chain")
+            # the paper's constructions name their markers (docs/solver.md, "The chain")
             if set(self.calibration.rod.labels) != {"D", "E", "F", "G"}:
                 problems.append("calibration.rod: solver.method 'paper' needs markers D, E, F, G")
             problems += [
@@ -738,7 +738,7 @@ def layout_errors(config: CellConfig) -> list[str]:
 
 
 def layout_warnings(config: CellConfig) -> list[str]:
-    """Marker layouts whose labels distances alone cannot tell apart (SOLVER_NOTES.md).
+    """Marker layouts whose labels distances alone cannot tell apart (docs/solver.md).
 
     Such a layout still solves, but only through the up prior: a body tilted past
     `solver.max_tilt_deg` would be refused, and a wrong `solver.up_axis` flips it.

@@ -1,4 +1,4 @@
-"""The PLC wire contract's register-level values (CONTRACTS.md section 1), defined once.
+"""The PLC wire contract's register-level values (docs/contracts.md section 1), defined once.
 
 Register values, bit positions and register offsets only: the PLC driver, its simulator,
 the state rules and the runtime all import them from here, so a number of the contract

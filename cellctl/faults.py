@@ -1,4 +1,4 @@
-"""Fault codes of the PLC contract (../shared/CONTRACTS.md, "Fault codes") and the typed error.
+"""Fault codes of the PLC contract (docs/contracts.md, "Fault codes") and the typed error.
 
 Every refusal anywhere in cellctl (solver, config, drivers) is a `CellFault` that
 carries one of these codes, so the runtime can hand it to the PLC unchanged.

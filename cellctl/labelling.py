@@ -1,6 +1,6 @@
 """Labelling: which unlabelled, unordered mocap point is which model marker.
 
-Interpretation tree (SOLVER_NOTES.md, "Marker labelling"): a partial assignment
+Interpretation tree (docs/solver.md, "Labelling"): a partial assignment
 is extended only by a point whose distances to every point already assigned
 match the model within `tol = max(1.5, 4 sqrt(2) sigma) + casting tolerance`, so
 strays drop out. Every complete assignment is then fitted (Kabsch, one batched

@@ -1,4 +1,4 @@
-"""How well a marker layout can be labelled: spread and distance symmetries (SOLVER_NOTES.md).
+"""How well a marker layout can be labelled: spread and distance symmetries (docs/solver.md).
 
 Pure numpy, below cellctl.config: it takes anything with `labels` and `points()` (a
 MarkerModel), so config can use it in its validators without importing back up.

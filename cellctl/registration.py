@@ -1,6 +1,6 @@
 """Rigid registration of labelled markers to their model: body pose in the camera frame.
 
-Two methods (SOLVER_NOTES.md, "The chain"):
+Two methods (docs/solver.md, "The chain"):
 
 - `kabsch`: least-squares rigid fit (Kabsch/Umeyama by SVD, reflection fixed so
   det R = +1). The maximum-likelihood pose under isotropic noise; uses every marker.

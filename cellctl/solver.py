@@ -1,6 +1,6 @@
 """The positioning solver: markers in, robot motion out. Pure numpy, no I/O.
 
-The chain (SOLVER_NOTES.md, corrected from the seed paper; docs/solver.md):
+The chain (docs/solver.md, corrected from the seed paper):
 
     T_VR* = T_VP* T_RP^-1        T_RP = [I, (0, 0, -(hp + hf))]
                                  T_VP* = [Rz(yaw), (offset_x, offset_y, H)]

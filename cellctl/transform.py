@@ -1,6 +1,6 @@
 """Rigid transforms and the two Euler conventions the cell speaks.
 
-Convention (SOLVER_NOTES.md): `T_XY` maps coordinates in frame {Y} to frame {X},
+Convention (docs/solver.md): `T_XY` maps coordinates in frame {Y} to frame {X},
 `p_X = R_XY p_Y + t_XY`; the columns of `R_XY` are {Y}'s axes written in {X}.
 Translations in mm, angles in degrees at the edges, radians inside.
 

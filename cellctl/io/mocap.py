@@ -1,4 +1,4 @@
-"""Motion-capture marker frames (CONTRACTS.md section 3): the source interface and JSON lines.
+"""Motion-capture marker frames (docs/contracts.md section 3): the source interface and JSON lines.
 
 A `MocapSource` keeps one connection to the mocap system alive in a background
 task (reconnecting with exponential backoff: none of the vendor clients does), and
@@ -389,7 +389,7 @@ def _finite(value: int | float) -> bool:
 
 
 class JsonlSource(MocapSource):
-    """The generic source: JSON lines over TCP, cellctl connects (CONTRACTS.md section 3).
+    """The generic source: JSON lines over TCP, cellctl connects (docs/contracts.md section 3).
 
     It owns its socket, so that it can leave it unread while nobody asks for frames and
     read what is waiting at once when somebody does (`_demand`).

@@ -1,7 +1,7 @@
 """Qualisys QTM real-time protocol source (package `qtm_rt`): 3D markers without labels.
 
 QTM streams unlabelled 3D points in mm in the frame its own calibration set, which
-is what CONTRACTS.md section 3 asks for. The link is qtm_rt's protocol and
+is what docs/contracts.md section 3 asks for. The link is qtm_rt's protocol and
 connection classes; the TCP connection is opened here rather than by
 `qtm_rt.connect`, which leaves its socket open when the version handshake fails
 or hangs (one leaked socket per reconnect attempt in a long-running service).

@@ -1,6 +1,6 @@
 """Blocking Modbus client transactions, FC3 and FC16 only, over TCP or RTU, for the PLC poll.
 
-The wire contract uses exactly two function codes (CONTRACTS.md section 1), so this module
+The wire contract uses exactly two function codes (docs/contracts.md section 1), so this module
 frames exactly those two: Modbus Application Protocol v1.1b3 sections 6.3 and 6.12, the
 MBAP header of Modbus Messaging on TCP/IP v1.0b section 3.1.3, and the RTU frame of Modbus
 over Serial Line v1.02 section 2.5.1 (CRC from pymodbus). One request, one answer, one

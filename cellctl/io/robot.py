@@ -1,4 +1,4 @@
-"""Robot driver: the contract's line protocol (CONTRACTS.md section 2) over TCP or serial.
+"""Robot driver: the contract's line protocol (docs/contracts.md section 2) over TCP or serial.
 
 Modelled on compas_rrc's client: every command gets a sequence number and futures
 tied to it; `ERR` is raised as an exception from the future. The driver knows no

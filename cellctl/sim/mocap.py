@@ -2,7 +2,7 @@
 
 `StreamSim` runs the camera clock and the faults, `TcpStreamSim` adds a TCP listener
 whose connections are the clients; `MocapSim` speaks the JSON-lines contract
-(CONTRACTS.md section 3); `QtmSim` and `NatNetSim` (qtm_server.py, natnet_server.py)
+(docs/contracts.md section 3); `QtmSim` and `NatNetSim` (qtm_server.py, natnet_server.py)
 serve the same frames on the vendor protocols. Frame k's points
 come from a generator seeded with (seed, k), so `points_for(k)` says exactly what
 frame k carried, whenever a client joined. `cellctl sim mocap` runs one from the

@@ -1,4 +1,4 @@
-"""Robot simulator: the robot side of the line protocol (CONTRACTS.md section 2).
+"""Robot simulator: the robot side of the line protocol (docs/contracts.md section 2).
 
 It tracks a tool pose relative to home, moves it linearly in time
 (distance / speed / speed_scale), stops it where it got on STOP (or when its

@@ -2,7 +2,7 @@
 
 Pure (no sockets, no clock): the motion-capture simulators stream `frame_points`,
 and the demo compares what the solver found with the truth held here (`T_C_R0`,
-`T_C_V`). Geometry and noise follow SOLVER_NOTES.md ("Accuracy"): valve A, B =
+`T_C_V`). Geometry and noise follow docs/solver.md ("Accuracy and speed"): valve A, B =
 (-/+150, 0, 0), C = (0, 150, 0); casting within +/-150 mm, any yaw, tilt <= 5 deg;
 home 500 mm above the casting area and 300 mm aside, tool z up; 0.4 mm noise.
 """
@@ -17,7 +17,7 @@ import numpy as np
 from cellctl.config import CalibrationConfig, MarkerModel
 from cellctl.transform import FloatArray, Transform, rot_x, rot_z
 
-#: the valve layout of SOLVER_NOTES.md, in the valve frame {V} (mm)
+#: the valve layout of docs/solver.md ("Accuracy and speed"), in the valve frame {V} (mm)
 DEFAULT_VALVE = MarkerModel(
     markers={"A": (-150.0, 0.0, 0.0), "B": (150.0, 0.0, 0.0), "C": (0.0, 150.0, 0.0)}
 )
