@@ -19,6 +19,7 @@ import os
 import sys
 from collections.abc import Sequence
 from types import ModuleType
+from typing import NoReturn
 
 from cellctl import __version__
 
@@ -42,6 +43,13 @@ EXIT_USAGE = 2
 EXIT_SIGINT = 130
 #: set to see the traceback of an unexpected error instead of the one-line message
 DEBUG_ENV = "CELLCTL_TRACEBACK"
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with a usage error on one line that says where to look (exit 2)."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(EXIT_USAGE, f"{self.prog}: {message} (see {self.prog} --help)\n")
 
 
 class CommandUnavailable(Exception):
@@ -69,7 +77,7 @@ def _chosen(argv: Sequence[str]) -> str | None:
 def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
     """The parser; only the command chosen in `argv` gets its arguments (and its import).
     `argv=None` builds every command (for the tests and the docs)."""
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="cellctl", description="Controller of the valve-positioning robot cell.",
         epilog="Exit codes: 0 done, 1 failed, 2 bad command line or config, 130 Ctrl-C; "
                "`cellctl COMMAND --help` for each command.")

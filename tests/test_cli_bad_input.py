@@ -113,6 +113,9 @@ def test_a_command_that_cannot_be_imported_is_an_error_not_a_missing_command(
     (["no-such-command"], 2), ([], 2), (["info"], 2), (["demo", "--cycles", "0"], 2),
     (["check-config", "/nonexistent.toml"], 2), (["sim", "plc", "--config", "/nope.toml"], 2),
     (["info", "/nonexistent.mcap"], 1), (["replay", "/nonexistent.mcap"], 1),
+    (["sim", "--log-level", "verbose", "robot"], 2),
+    (["sim", "robot", "--log-level", "verbose"], 2),
+    (["replay", "x.mcap", "--since", "yesterday"], 2),
 ])
 def test_one_exit_code_scheme(args: list[str], code: int, tmp_path: Path) -> None:
     """2: the command line or the config is wrong; 1: the work failed (README)."""
@@ -120,6 +123,8 @@ def test_one_exit_code_scheme(args: list[str], code: int, tmp_path: Path) -> Non
                           cwd=tmp_path)
     assert done.returncode == code, done.stderr
     assert done.stdout == "" and done.stderr and "Traceback" not in done.stderr
+    if args:  # without a command, the whole help goes to stderr
+        assert len(done.stderr.strip().splitlines()) == 1, done.stderr
 
 
 @pytest.mark.parametrize("args", [
