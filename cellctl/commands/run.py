@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import signal
+import sys
 from typing import Any
 
 import structlog
@@ -60,6 +61,9 @@ async def serve(cfg: Any) -> int:
         await runtime.start()
     except OSError as err:  # e.g. the log directory cannot be written
         log.error("start_failed", error=str(err))
+        what = f"{err.filename}: {err.strerror}" if err.filename else str(err)
+        print(f"cellctl run: cannot start: {what} (cell.state_dir and cell.log_dir must be "
+              "directories cellctl can write)", file=sys.stderr)
         await runtime.close()
         return 1
     notifier.ready(status_text(runtime.status))
