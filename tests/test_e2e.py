@@ -192,7 +192,9 @@ def test_demo_command(fault: str | None, tmp_path: Path) -> None:
     assert len(table) == 2
     if fault:
         assert "injected" in table[1] and "recovered" in table[1]
-        assert "FAULT: state 9" in out and "RESET" in out
+        assert "FAULT: state Fault (9), fault " in out and "RESET" in out
+        if fault == "robot-error":  # the fault's name and the robot's own reason
+            assert "fault ROBOT_ERROR (5), robot said ERR 17 joint 3 soft limit" in out
     else:
         assert all(ln.rstrip().endswith("ok") for ln in table)
     assert list(tmp_path.glob("*.mcap"))
