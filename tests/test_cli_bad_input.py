@@ -116,6 +116,8 @@ def test_a_command_that_cannot_be_imported_is_an_error_not_a_missing_command(
     (["sim", "--log-level", "verbose", "robot"], 2),
     (["sim", "robot", "--log-level", "verbose"], 2),
     (["replay", "x.mcap", "--since", "yesterday"], 2),
+    (["sim", "robot", "--port", "99999"], 2), (["sim", "plc", "--unit-id", "999"], 2),
+    (["sim", "mocap", "--dropout", "2"], 2), (["demo", "--seed", "-1"], 2),
 ])
 def test_one_exit_code_scheme(args: list[str], code: int, tmp_path: Path) -> None:
     """2: the command line or the config is wrong; 1: the work failed (README)."""

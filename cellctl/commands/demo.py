@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cellctl import argtypes
 from cellctl.config import load_config
 from cellctl.demo import (
     FAULTS,
@@ -41,7 +42,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="where the recording and the log go (default ./logs)")
     parser.add_argument("--fault", choices=sorted(FAULTS),
                         help="take one cycle down this fault path, then RESET")
-    parser.add_argument("--seed", type=int, default=0, help="casting poses and marker noise")
+    parser.add_argument("--seed", type=argtypes.non_negative_int, default=0,
+                        help="seed of the casting poses and the marker noise (default 0)")
 
 
 def _logs_problem(logs: Path) -> str | None:

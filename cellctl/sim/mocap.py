@@ -26,6 +26,7 @@ from typing import ClassVar, Generic, TypeVar
 import numpy as np
 import structlog
 
+from cellctl import argtypes
 from cellctl.config import CalibrationConfig, ConfigError, load_config
 from cellctl.sim.scene import DEFAULT_VALVE, Scene
 from cellctl.transform import FloatArray
@@ -257,17 +258,17 @@ def add_cli(parser: argparse.ArgumentParser) -> None:
                         "(Qualisys QTM RT) or natnet (OptiTrack Motive) (default jsonl)")
     parser.add_argument("--host", default="127.0.0.1",
                         help="address to listen on (default 127.0.0.1)")
-    parser.add_argument("--port", type=int,
+    parser.add_argument("--port", type=argtypes.port,
                         help="TCP port (default: the protocol's, 7010, 22223 or 1510)")
-    parser.add_argument("--rate", type=float, default=100.0,
+    parser.add_argument("--rate", type=argtypes.positive, default=100.0,
                         help="frames per second (default 100)")
-    parser.add_argument("--seed", type=int, default=0,
+    parser.add_argument("--seed", type=argtypes.non_negative_int, default=0,
                         help="seed of the noise and of the casting's pose (default 0)")
-    parser.add_argument("--sigma", type=float, default=0.4,
+    parser.add_argument("--sigma", type=argtypes.non_negative, default=0.4,
                         help="marker noise per axis in mm (default 0.4)")
-    parser.add_argument("--strays", type=int, default=0,
+    parser.add_argument("--strays", type=argtypes.non_negative_int, default=0,
                         help="stray points (reflections) added to each frame (default 0)")
-    parser.add_argument("--dropout", type=float, default=0.0,
+    parser.add_argument("--dropout", type=argtypes.probability, default=0.0,
                         help="probability that a marker is missing from a frame (default 0)")
     parser.add_argument("--rod", action="store_true",
                         help="the calibration T-rod is on the flange (shown in the frames)")
@@ -278,7 +279,7 @@ def add_cli(parser: argparse.ArgumentParser) -> None:
                         help="valve code whose markers the casting carries (needs --config)")
     parser.add_argument("--natnet-version", default="4.1",
                         help="NatNet stream version to speak, 3.0 or later (default 4.1)")
-    parser.add_argument("--duration", type=float, default=0.0,
+    parser.add_argument("--duration", type=argtypes.non_negative, default=0.0,
                         help="stop after this many seconds; 0 = until Ctrl-C (default 0)")
 
 

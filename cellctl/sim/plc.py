@@ -24,6 +24,7 @@ from pymodbus.server import ModbusSerialServer, ModbusTcpServer
 from pymodbus.server.base import ModbusBaseServer
 from pymodbus.simulator import DataType, SimData, SimDevice
 
+from cellctl import argtypes
 from cellctl.config import ConfigError, PlcConfig, load_config
 from cellctl.contract import (
     COMMAND_BLOCK_SIZE,
@@ -285,16 +286,17 @@ def add_cli(parser: argparse.ArgumentParser) -> None:
                         help="cell TOML: take port, unit id, register bases and serial line "
                         "settings from its [plc] section (the options below override it)")
     parser.add_argument("--host", help="address to listen on (default 127.0.0.1)")
-    parser.add_argument("--port", type=int, help="TCP port, 0 = any free one (default 5020)")
-    parser.add_argument("--unit-id", type=int, help="Modbus unit id (default 1)")
+    parser.add_argument("--port", type=argtypes.port,
+                        help="TCP port, 0 = any free one (default 5020)")
+    parser.add_argument("--unit-id", type=argtypes.unit_id, help="Modbus unit id (default 1)")
     parser.add_argument("--serial-port", metavar="DEVICE",
                         help="serve Modbus RTU instead of TCP on this serial device (the far "
                         "end of cellctl's plc.serial_port)")
-    parser.add_argument("--valve-code", type=int, default=1,
+    parser.add_argument("--valve-code", type=argtypes.register_value, default=1,
                         help="valve code the operator puts in register 2 (default 1)")
-    parser.add_argument("--pace", type=float, default=1.0,
+    parser.add_argument("--pace", type=argtypes.non_negative, default=1.0,
                         help="seconds the operator takes between steps (default 1)")
-    parser.add_argument("--cycles", type=int, default=0,
+    parser.add_argument("--cycles", type=argtypes.non_negative_int, default=0,
                         help="welds to do, then stop; 0 = forever (default 0)")
     parser.add_argument("--no-operator", action="store_true",
                         help="only serve the registers and the heartbeat; no operator script")

@@ -27,6 +27,7 @@ from enum import StrEnum
 import numpy as np
 import structlog
 
+from cellctl import argtypes
 from cellctl.io.lines import LineLink, TcpLineLink, open_fd, open_serial
 from cellctl.io.robot import format_number
 from cellctl.transform import FloatArray, Transform, rotation_angle_deg
@@ -309,18 +310,18 @@ def add_cli(parser: argparse.ArgumentParser) -> None:
     """Options of `cellctl sim robot`."""
     parser.add_argument("--host", default="127.0.0.1",
                         help="address to listen on (default 127.0.0.1)")
-    parser.add_argument("--port", type=int, default=49152,
+    parser.add_argument("--port", type=argtypes.port, default=49152,
                         help="TCP port, 0 = any free one (default 49152, cellctl's robot.port)")
-    parser.add_argument("--speed-scale", type=float, default=1.0,
+    parser.add_argument("--speed-scale", type=argtypes.positive, default=1.0,
                         help="run motions this many times faster than real (default 1)")
-    parser.add_argument("--home-speed", type=float, default=100.0,
+    parser.add_argument("--home-speed", type=argtypes.positive, default=100.0,
                         help="speed of HOME in mm/s (default 100)")
     serial_group = parser.add_mutually_exclusive_group()
     serial_group.add_argument("--pty", action="store_true",
                               help="also serve on a new pseudo-terminal (its path is printed)")
     serial_group.add_argument("--serial", metavar="PATH",
                               help="also serve on this serial device")
-    parser.add_argument("--baudrate", type=int, default=9600,
+    parser.add_argument("--baudrate", type=argtypes.positive_int, default=9600,
                         help="serial line speed, 8N1 (default 9600)")
 
 
@@ -329,8 +330,7 @@ def run_cli(args: argparse.Namespace) -> int:
     try:
         asyncio.run(_serve(args))
     except OSError as err:
-        print(f"cellctl sim robot: cannot serve on {args.host}:{args.port}: "
-              f"{err.strerror or err}", file=sys.stderr)
+        print(f"cellctl sim robot: cannot serve: {err}", file=sys.stderr)
         return 1
     return 0
 
