@@ -8,7 +8,8 @@ is reported as an error, never left out of the command list.
 Exit codes, the same for every command (README, "Exit codes"): 0 done, 1 the work
 failed (a cycle, a damaged or unreadable file, a link), 2 the command line or the cell
 config is wrong, 130 / 143 stopped by Ctrl-C / SIGTERM (`run` and `sim`, which run until
-stopped, end with 0); `solve` exits with the fault code of a refused cycle. Errors go to stderr, one line each, never as a traceback.
+stopped, end with 0); `solve` exits with the fault code of a refused cycle. Errors go
+to stderr, one line each, never as a traceback.
 """
 
 from __future__ import annotations

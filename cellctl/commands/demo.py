@@ -27,6 +27,7 @@ from cellctl.demo import (
     FAULTS,
     CycleReport,
     FaultKind,
+    SimCell,
     reference_config_path,
     sim_cell,
     summary_table,
@@ -70,21 +71,37 @@ def run(args: argparse.Namespace) -> int:
     return asyncio.run(demo(args.cycles, args.logs, args.fault, args.seed))
 
 
+async def _run_cycles(cell: SimCell, cycles: int, fault: FaultKind | None,
+                      reports: list[CycleReport]) -> None:
+    """Calibrate, then `cycles` cycles (one down the `fault` path), into `reports`."""
+    sims = cell.sims
+    print(f"cell up: PLC sim :{sims.plc.port}, robot sim :{sims.robot.port}, "
+          f"mocap sim :{sims.mocap.port}; recording to {cell.runtime.recording}", flush=True)
+    await cell.operator.calibrate()
+    codes = sorted(cell.cfg.recipes)
+    fault_at = min(2, cycles) if fault else 0
+    for n in range(1, cycles + 1):
+        code = int(cell.operator.rng.choice(codes))
+        reports.append(await cell.operator.cycle(
+            n, cycles, code, fault if n == fault_at else None))
+
+
 async def demo(cycles: int, logs: Path, fault: FaultKind | None, seed: int) -> int:
-    """Run the demo; Ctrl-C or SIGTERM stops it cleanly (the controller closes its
-    recording with a footer) and the exit code is 128 + the signal number."""
+    """Run the demo; Ctrl-C or SIGTERM stops it cleanly and the exit code is 128 + the
+    signal number. A signal cancels the cycles only, never the controller's close, so
+    the recording always gets its footer."""
     log_file = logs / f"demo-{stamp()}.log"
     reports: list[CycleReport] = []
     recording = None
     loop = asyncio.get_running_loop()
-    task = asyncio.current_task()
-    assert task is not None
+    work: asyncio.Task[None] | None = None
     stopped_by: list[signal.Signals] = []
 
     def stop(sig: signal.Signals) -> None:
         if not stopped_by:
             stopped_by.append(sig)
-            task.cancel()
+            if work is not None:
+                work.cancel()
 
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, stop, sig)
@@ -92,23 +109,14 @@ async def demo(cycles: int, logs: Path, fault: FaultKind | None, seed: int) -> i
             tempfile.TemporaryDirectory(prefix="cellctl-demo-") as state:
         configure_logging("info", json=True, stream=stream)
         base = load_config(reference_config_path(), log_warnings=False)
-        fault_at = min(2, cycles) if fault else 0
         try:
             async with sim_cell(base, state_dir=Path(state), log_dir=logs, seed=seed) as cell:
                 recording = cell.runtime.recording
-                sims = cell.sims
-                print(f"cell up: PLC sim :{sims.plc.port}, robot sim :{sims.robot.port}, "
-                      f"mocap sim :{sims.mocap.port}; recording to {recording}", flush=True)
-                await cell.operator.calibrate()
-                codes = sorted(cell.cfg.recipes)
-                for n in range(1, cycles + 1):
-                    code = int(cell.operator.rng.choice(codes))
-                    reports.append(await cell.operator.cycle(
-                        n, cycles, code, fault if n == fault_at else None))
-        except asyncio.CancelledError:
-            if not stopped_by:
-                raise
-            task.uncancel()
+                if not stopped_by:  # a signal during start-up: straight to the close
+                    work = asyncio.create_task(_run_cycles(cell, cycles, fault, reports))
+                    await asyncio.wait([work])
+                    if not work.cancelled():
+                        work.result()  # the failure of a step, if any
         except (TimeoutError, RuntimeError, OSError) as err:
             print(f"cellctl demo: stopped: {err}", file=sys.stderr)
         finally:
