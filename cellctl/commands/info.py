@@ -12,19 +12,16 @@ import json
 import sys
 from datetime import datetime
 from pathlib import Path
-from typing import Any
 
+from cellctl.commands import recording_problem
 from cellctl.record.info import FileInfo, file_info
 
 
-def register(subparsers: Any) -> None:
-    parser = subparsers.add_parser("info", help="summarise recordings (span, cycles, faults)",
-                                   description=__doc__)
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("files", nargs="+", type=Path, help="MCAP recordings")
     parser.add_argument("--scan", action="store_true",
                         help="read every record (checks CRCs) instead of trusting the index")
     parser.add_argument("--json", action="store_true", help="one JSON object per file")
-    parser.set_defaults(func=run)
 
 
 def _time(t_ns: int | None) -> str:
@@ -66,8 +63,14 @@ def describe(info: FileInfo) -> list[str]:
 def run(args: argparse.Namespace) -> int:
     status = 0
     for path in args.files:
-        if not path.is_file():
-            print(f"{path}: no such file", file=sys.stderr)
+        problem = recording_problem(path)
+        if path.is_dir():
+            problem = (f"{path}: is a directory: name the recordings in it ({path}/*.mcap), "
+                       f"or audit them all with cellctl replay {path}")
+        if problem:
+            print(f"cellctl info: {problem}", file=sys.stderr)
+            if args.json:
+                print(json.dumps({"path": str(path), "error": problem}))
             status = 1
             continue
         info = file_info(path, scan=args.scan)

@@ -10,32 +10,28 @@ in force between cycles (RELOADING, then READY); other changed keys need a resta
 
 from __future__ import annotations
 
+import argparse
 import asyncio
 import contextlib
 import signal
+import sys
 from typing import Any
 
 import structlog
 
 from cellctl.commands import load_config_or_explain
 from cellctl.io.plc_modbus import StatusBlock
-from cellctl.logs import configure_logging
+from cellctl.logs import LOG_LEVELS, configure_logging
 from cellctl.runtime import CellRuntime, RecipeReloadResult
 from cellctl.states import State
 from cellctl.systemd import Notifier, WatchdogFeeder, service_paths, watchdog_interval
 
 log = structlog.get_logger()
 
-LOG_LEVELS = ("debug", "info", "warning", "error")
-
-
-def register(subparsers: Any) -> None:
-    parser = subparsers.add_parser("run", help="run the cell controller (the service)",
-                                   description=__doc__)
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", required=True, metavar="FILE", help="the cell TOML file")
     parser.add_argument("--log-level", default="info", choices=LOG_LEVELS,
                         help="log level (default info); JSON lines when stdout is not a tty")
-    parser.set_defaults(func=run)
 
 
 def run(args: Any) -> int:
@@ -98,6 +94,9 @@ async def serve(cfg: Any) -> int:
         await runtime.start()
     except OSError as err:  # e.g. the log directory cannot be written
         log.error("start_failed", error=str(err))
+        what = f"{err.filename}: {err.strerror}" if err.filename else str(err)
+        print(f"cellctl run: cannot start: {what} (cell.state_dir and cell.log_dir must be "
+              "directories cellctl can write)", file=sys.stderr)
         await runtime.close()
         return 1
     notifier.ready(status_text(runtime.status))

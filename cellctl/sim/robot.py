@@ -1,4 +1,4 @@
-"""Robot simulator: the robot side of the line protocol (CONTRACTS.md section 2).
+"""Robot simulator: the robot side of the line protocol (docs/contracts.md section 2).
 
 It tracks a tool pose relative to home, moves it linearly in time
 (distance / speed / speed_scale), stops it where it got on STOP (or when its
@@ -18,6 +18,7 @@ import contextlib
 import math
 import os
 import signal
+import sys
 import time
 import tty
 from dataclasses import dataclass
@@ -26,6 +27,7 @@ from enum import StrEnum
 import numpy as np
 import structlog
 
+from cellctl import argtypes
 from cellctl.io.lines import LineLink, TcpLineLink, open_fd, open_serial
 from cellctl.io.robot import format_number
 from cellctl.transform import FloatArray, Transform, rotation_angle_deg
@@ -136,7 +138,7 @@ class RobotSim:
         loop = asyncio.get_running_loop()
         self._server = await loop.create_server(self._tcp_session, self.host, self.port)
         self.port = self._server.sockets[0].getsockname()[1]
-        log.info("robot sim listening", host=self.host, port=self.port)
+        log.info("robot_sim_listening", host=self.host, port=self.port)
 
     async def start_serial(self, path: str | None = None, baudrate: int = 9600) -> str:
         """Serve on serial device `path`, or on a new pty when None; returns the path."""
@@ -150,7 +152,7 @@ class RobotSim:
         else:
             session.link = open_serial(path, baudrate, session)
         self._sessions.add(session)
-        log.info("robot sim on serial", path=path)
+        log.info("robot_sim_serial", path=path)
         return path
 
     async def stop(self) -> None:
@@ -190,7 +192,7 @@ class RobotSim:
     ) -> None:
         """Misbehave: see SimFault. `code`/`text`/`ack` for ERR, `count` for GARBAGE."""
         fault = SimFault(fault)
-        log.info("robot sim fault injected", fault=fault.value)
+        log.info("robot_sim_fault_injected", fault=fault.value)
         if fault is SimFault.ERR:
             self._err = (code, text, ack)
         elif fault is SimFault.HANG:
@@ -229,7 +231,7 @@ class RobotSim:
     def _session_lost(self, session: _Session, reason: str) -> None:
         self._sessions.discard(session)
         if self._motion is not None and self._motion.session is session:
-            log.warning("robot sim client lost during motion: holding", reason=reason)
+            log.warning("robot_sim_client_lost_holding", reason=reason)
             self._halt()
 
     def _command(self, session: _Session, raw: bytes) -> None:
@@ -237,7 +239,7 @@ class RobotSim:
         self.received.append((time.monotonic(), text))
         fields = text.split()
         if len(fields) < 2 or not fields[1].isdigit():
-            log.warning("robot sim bad line", raw=repr(raw))
+            log.warning("robot_sim_bad_line", raw=repr(raw))
             return
         verb, seq = fields[0], fields[1]
         if verb == "PING":
@@ -306,16 +308,21 @@ class RobotSim:
 
 def add_cli(parser: argparse.ArgumentParser) -> None:
     """Options of `cellctl sim robot`."""
-    parser.add_argument("--host", default="127.0.0.1", help="address to listen on")
-    parser.add_argument("--port", type=int, default=49152, help="TCP port (0 = any free)")
-    parser.add_argument(
-        "--speed-scale", type=float, default=1.0, help="run motions this many times faster"
-    )
-    parser.add_argument("--home-speed", type=float, default=100.0, help="HOME speed, mm/s")
+    parser.add_argument("--host", default="127.0.0.1",
+                        help="address to listen on (default 127.0.0.1)")
+    parser.add_argument("--port", type=argtypes.port, default=49152,
+                        help="TCP port, 0 = any free one (default 49152, cellctl's robot.port)")
+    parser.add_argument("--speed-scale", type=argtypes.positive, default=1.0,
+                        help="run motions this many times faster than real (default 1)")
+    parser.add_argument("--home-speed", type=argtypes.positive, default=100.0,
+                        help="speed of HOME in mm/s (default 100)")
     serial_group = parser.add_mutually_exclusive_group()
-    serial_group.add_argument("--pty", action="store_true", help="also serve on a new pty")
-    serial_group.add_argument("--serial", metavar="PATH", help="also serve on a serial device")
-    parser.add_argument("--baudrate", type=int, default=9600, help="serial baud rate (8N1)")
+    serial_group.add_argument("--pty", action="store_true",
+                              help="also serve on a new pseudo-terminal (its path is printed)")
+    serial_group.add_argument("--serial", metavar="PATH",
+                              help="also serve on this serial device")
+    parser.add_argument("--baudrate", type=argtypes.positive_int, default=9600,
+                        help="serial line speed, 8N1 (default 9600)")
 
 
 def run_cli(args: argparse.Namespace) -> int:
@@ -323,7 +330,7 @@ def run_cli(args: argparse.Namespace) -> int:
     try:
         asyncio.run(_serve(args))
     except OSError as err:
-        print(f"cellctl sim robot: {err}")
+        print(f"cellctl sim robot: cannot serve: {err}", file=sys.stderr)
         return 1
     return 0
 
