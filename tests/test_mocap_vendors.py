@@ -19,14 +19,9 @@ from mocap_helpers import fast_config, until
 from natnet import Version
 
 from cellctl.io.mocap import MocapSource, open_source
-from cellctl.io.mocap_natnet import decode_frame
+from cellctl.io.mocap_natnet import PARAM_OCCLUDED, PARAM_UNLABELED, decode_frame
 from cellctl.sim.mocap import MocapSim, StreamSim
-from cellctl.sim.natnet_server import (
-    PARAM_OCCLUDED,
-    PARAM_UNLABELED,
-    NatNetSim,
-    frame_of_data,
-)
+from cellctl.sim.natnet_server import NatNetSim, frame_of_data
 from cellctl.sim.qtm_server import QtmSim
 from cellctl.sim.scene import Scene
 

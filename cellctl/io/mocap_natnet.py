@@ -30,16 +30,22 @@ from natnet.packet_buffer import PacketBuffer
 from cellctl.io.mocap import MocapSource
 from cellctl.transform import FloatArray
 
+# The NatNet protocol's numbers (NatNet SDK), one home for the driver and cellctl.sim.
 NAT_CONNECT = 0
 NAT_SERVERINFO = 1
+NAT_REQUEST_MODELDEF = 4
+NAT_MODELDEF = 5
 NAT_FRAMEOFDATA = 7
 NAT_DISCONNECT = 9
 NAT_KEEPALIVE = 10
+NAT_UNRECOGNIZED_REQUEST = 100
+#: labelled-marker param bits: position predicted, not measured; marker not in an asset
+PARAM_OCCLUDED = 0x01
+PARAM_UNLABELED = 0x10
+#: NatNet positions are metres
+METRES_TO_MM = 1000.0
 #: seconds between keep-alives (and between NAT_CONNECT retries until the server answers)
 KEEPALIVE_PERIOD = 0.5
-#: labelled-marker param bit: position predicted, not measured
-OCCLUDED = 0x01
-METRES_TO_MM = 1000.0
 
 
 def packet(message_id: int, payload: bytes = b"") -> bytes:
@@ -59,7 +65,7 @@ def decode_frame(data: bytes, version: Version) -> tuple[int, float, FloatArray]
     except struct.error as err:  # ran past the end: truncated, or counts that are garbage
         raise ValueError(f"truncated or malformed frame of data: {err}") from None
     if frame.labeled_markers is not None:
-        positions = [m.pos for m in frame.labeled_markers if not (m.param or 0) & OCCLUDED]
+        positions = [m.pos for m in frame.labeled_markers if not (m.param or 0) & PARAM_OCCLUDED]
     else:
         positions = list(frame.unlabeled_marker_pos)
     points = np.array(positions, dtype=float).reshape(-1, 3) * METRES_TO_MM

@@ -17,21 +17,23 @@ import asyncio
 import struct
 import time
 
+from cellctl.io.mocap_natnet import (
+    METRES_TO_MM,
+    NAT_CONNECT,
+    NAT_DISCONNECT,
+    NAT_FRAMEOFDATA,
+    NAT_KEEPALIVE,
+    NAT_MODELDEF,
+    NAT_REQUEST_MODELDEF,
+    NAT_SERVERINFO,
+    NAT_UNRECOGNIZED_REQUEST,
+    PARAM_UNLABELED,
+    packet,
+)
 from cellctl.sim.mocap import StreamSim
 from cellctl.sim.scene import Scene
 from cellctl.transform import FloatArray
 
-NAT_CONNECT = 0
-NAT_SERVERINFO = 1
-NAT_REQUEST_MODELDEF = 4
-NAT_MODELDEF = 5
-NAT_FRAMEOFDATA = 7
-NAT_DISCONNECT = 9
-NAT_KEEPALIVE = 10
-NAT_UNRECOGNIZED_REQUEST = 100
-#: labelled-marker params: occluded, unlabelled (NatNet SDK)
-PARAM_OCCLUDED = 0x01
-PARAM_UNLABELED = 0x10
 #: a client not heard from for this long (s) gets no more frames
 CLIENT_TIMEOUT = 3.0
 CLOCK_HZ = 10_000_000
@@ -49,16 +51,13 @@ def parse_version(text: str) -> tuple[int, int]:
     return major, minor
 
 
-def message(message_id: int, payload: bytes) -> bytes:
-    return struct.pack("<HH", message_id, len(payload)) + payload
-
 
 def server_info(version: tuple[int, int], data_port: int) -> bytes:
     """NAT_SERVERINFO as Motive sends it (Motive 2.x streams NatNet 3, Motive 3.x NatNet 4)."""
     app = (3 if version >= (4, 0) else 2, 1, 0, 0)
     payload = b"Motive".ljust(256, b"\0") + bytes(app) + bytes((*version, 0, 0))
     payload += struct.pack("<QH?4s", CLOCK_HZ, data_port, False, bytes(4))
-    return message(NAT_SERVERINFO, payload)
+    return packet(NAT_SERVERINFO, payload)
 
 
 def frame_of_data(
@@ -91,7 +90,7 @@ def frame_of_data(
     if version >= (4, 0):
         body += struct.pack("<II", int(t), int((t % 1.0) * 2**32))  # precision timestamp
     body += struct.pack("<H", 0)
-    return message(NAT_FRAMEOFDATA, body)
+    return packet(NAT_FRAMEOFDATA, body)
 
 
 class _Endpoint(asyncio.DatagramProtocol):
@@ -159,9 +158,9 @@ class NatNetSim(StreamSim):
         elif message_id == NAT_DISCONNECT:
             self._clients.pop(addr, None)
         elif message_id == NAT_REQUEST_MODELDEF:
-            self._reply(message(NAT_MODELDEF, struct.pack("<I", 0)), addr)
+            self._reply(packet(NAT_MODELDEF, struct.pack("<I", 0)), addr)
         else:
-            self._reply(message(NAT_UNRECOGNIZED_REQUEST, b""), addr)
+            self._reply(packet(NAT_UNRECOGNIZED_REQUEST, b""), addr)
 
     def _send(self, data: bytes) -> None:
         cutoff = time.monotonic() - CLIENT_TIMEOUT
@@ -172,8 +171,8 @@ class NatNetSim(StreamSim):
                 self._reply(data, addr)
 
     def _send_frame(self, frame: int, t: float, points: FloatArray) -> None:
-        self._send(frame_of_data(frame, t, points / 1000.0, self.version))
+        self._send(frame_of_data(frame, t, points / METRES_TO_MM, self.version))
 
     def _send_garbage(self, frame: int, t: float) -> None:
         body = struct.pack("<I", frame) + b"\xff" * 40  # list counts of 4 billion
-        self._send(message(NAT_FRAMEOFDATA, body))
+        self._send(packet(NAT_FRAMEOFDATA, body))
