@@ -30,7 +30,8 @@ from cellctl.config import CellConfig, Limits, MarkerModel, Recipe, SolverConfig
 from cellctl.faults import CalibrationInvalid, MarkersInvalid, OutOfLimits
 from cellctl.labelling import Averaged, Labelled, average_frames, fit_problem, label_frame
 from cellctl.registration import FloatArray, Method, register, register_batch
-from cellctl.transform import Oat, Rpy, Transform, oat_angles, rot_z, rotation_angles_deg
+from cellctl.transform import Oat, Rpy, Transform, rot_z
+from cellctl.transform_batch import oat_angles, rotation_angles_deg
 
 __all__ = [
     "Averaged",

@@ -9,26 +9,29 @@ Translations in mm, angles in degrees at the edges, radians inside.
 - Roll-pitch-yaw: Z-Y-X, `R = Rz(yaw) Ry(pitch) Rx(roll)`, i.e. rotations about
   the fixed axes x, then y, then z (seed paper eqs 20-22, read correctly).
 
-Both extractions handle their singularity in the open: at `sin A = 0` (O-A-T) or
-`cos pitch = 0` (RPY) only a sum of two angles is defined, and the first of them
-is set to 0. The last angle is taken after removing the first, so the recovered
-matrix is exact to rounding at, and near, the singularity.
+The conventions and their singularities are written once, batched, in
+`cellctl.transform_batch`; this module is the single-pose face of them.
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
-FloatArray = NDArray[np.float64]
-
-#: Below this |sin| of the middle angle an Euler triple is treated as singular. The
-#: extractions stay exact on either side of it, so it only has to be above rounding.
-SINGULAR_EPS = 1e-12
+from cellctl.transform_batch import (
+    FloatArray,
+    matrices_from_oat,
+    matrices_from_rpy,
+    oat_angles,
+    rotation_angles_deg,
+    rotations_x,
+    rotations_y,
+    rotations_z,
+    rpy_angles,
+)
 
 
 class Oat(NamedTuple):
@@ -55,70 +58,22 @@ class Rpy(NamedTuple):
 
 def rot_x(angle_rad: float) -> FloatArray:
     """Active rotation about x by `angle_rad`, shape (3, 3)."""
-    c, s = math.cos(angle_rad), math.sin(angle_rad)
-    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+    return rotations_x(angle_rad)
 
 
 def rot_y(angle_rad: float) -> FloatArray:
     """Active rotation about y by `angle_rad`, shape (3, 3)."""
-    c, s = math.cos(angle_rad), math.sin(angle_rad)
-    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+    return rotations_y(angle_rad)
 
 
 def rot_z(angle_rad: float) -> FloatArray:
     """Active rotation about z by `angle_rad`, shape (3, 3)."""
-    c, s = math.cos(angle_rad), math.sin(angle_rad)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-def rotation_angles_deg(rotation: ArrayLike) -> FloatArray:
-    """Angles of rotations (..., 3, 3) in degrees, [0, 180]; accurate near 0 (atan2, not acos)."""
-    r = np.asarray(rotation, dtype=float)
-    axis_sin = np.sqrt(
-        (r[..., 2, 1] - r[..., 1, 2]) ** 2
-        + (r[..., 0, 2] - r[..., 2, 0]) ** 2
-        + (r[..., 1, 0] - r[..., 0, 1]) ** 2
-    )
-    trace = r[..., 0, 0] + r[..., 1, 1] + r[..., 2, 2]
-    return np.asarray(np.degrees(np.arctan2(axis_sin, trace - 1.0)))
+    return rotations_z(angle_rad)
 
 
 def rotation_angle_deg(rotation: ArrayLike) -> float:
     """Angle of one rotation matrix in degrees, [0, 180]."""
     return float(rotation_angles_deg(rotation))
-
-
-def oat_angles(rotation: ArrayLike) -> FloatArray:
-    """Kawasaki (O, A, T) in degrees of rotations (..., 3, 3), shape (..., 3).
-
-    O and A come from the third column; T from row 2 of `Rz(-O) R = Ry(A) Rz(T)`,
-    which is `(sin T, cos T, 0)` for every A. So T absorbs the rounding of O near
-    the singularity and the angles rebuild R to rounding error even there.
-    At `sin A = 0` (A = 0 or 180) only O +- T is defined and O is set to 0.
-    """
-    r = np.asarray(rotation, dtype=float)
-    sin_a = np.hypot(r[..., 0, 2], r[..., 1, 2])
-    a = np.arctan2(sin_a, r[..., 2, 2])
-    o = np.where(sin_a < SINGULAR_EPS, 0.0, np.arctan2(r[..., 1, 2], r[..., 0, 2]))
-    co, so = np.cos(o), np.sin(o)
-    t = np.arctan2(co * r[..., 1, 0] - so * r[..., 0, 0], co * r[..., 1, 1] - so * r[..., 0, 1])
-    return np.degrees(np.stack([o, a, t], axis=-1))
-
-
-def rpy_angles(rotation: ArrayLike) -> FloatArray:
-    """(roll, pitch, yaw) ZYX in degrees of rotations (..., 3, 3), shape (..., 3).
-
-    Roll and pitch come from the third row; yaw from column 2 of
-    `R Rx(-roll) = Rz(yaw) Ry(pitch)`, which is `(-sin yaw, cos yaw, 0)` for every
-    pitch (exact at pitch +-90 too). At `cos pitch = 0` roll is set to 0.
-    """
-    r = np.asarray(rotation, dtype=float)
-    cos_pitch = np.hypot(r[..., 0, 0], r[..., 1, 0])
-    pitch = np.arctan2(-r[..., 2, 0], cos_pitch)
-    roll = np.where(cos_pitch < SINGULAR_EPS, 0.0, np.arctan2(r[..., 2, 1], r[..., 2, 2]))
-    cr, sr = np.cos(roll), np.sin(roll)
-    yaw = np.arctan2(sr * r[..., 0, 2] - cr * r[..., 0, 1], cr * r[..., 1, 1] - sr * r[..., 1, 2])
-    return np.degrees(np.stack([roll, pitch, yaw], axis=-1))
 
 
 @dataclass(frozen=True, eq=False)
@@ -153,16 +108,14 @@ class Transform:
     @classmethod
     def from_oat(cls, x: float, y: float, z: float, o: float, a: float, t: float) -> Transform:
         """From Kawasaki `TRANS(x, y, z, o, a, t)` (mm, degrees)."""
-        r = rot_z(math.radians(o)) @ rot_y(math.radians(a)) @ rot_z(math.radians(t))
-        return cls(r, np.array([x, y, z], dtype=float))
+        return cls(matrices_from_oat((o, a, t)), np.array([x, y, z], dtype=float))
 
     @classmethod
     def from_rpy(
         cls, x: float, y: float, z: float, roll: float, pitch: float, yaw: float
     ) -> Transform:
         """From translation (mm) and roll-pitch-yaw ZYX (degrees)."""
-        r = rot_z(math.radians(yaw)) @ rot_y(math.radians(pitch)) @ rot_x(math.radians(roll))
-        return cls(r, np.array([x, y, z], dtype=float))
+        return cls(matrices_from_rpy((roll, pitch, yaw)), np.array([x, y, z], dtype=float))
 
     def matrix(self) -> FloatArray:
         """The homogeneous (4, 4) matrix."""

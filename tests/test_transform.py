@@ -8,13 +8,15 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from cellctl.transform import (
-    Transform,
+from cellctl.transform import Transform, rot_x, rot_y, rot_z
+from cellctl.transform_batch import (
+    matrices_from_oat,
+    matrices_from_rpy,
     oat_angles,
-    rot_x,
-    rot_y,
-    rot_z,
     rotation_angles_deg,
+    rotations_x,
+    rotations_y,
+    rotations_z,
     rpy_angles,
 )
 
@@ -149,3 +151,22 @@ def test_rotation_angle_is_accurate_near_0_and_180(deg: float) -> None:
     assert abs(dist - 5.0) < 1e-12 and abs(ang - deg) < 1e-9
     batch = rotation_angles_deg(np.stack([pose.rotation, np.eye(3), rot_z(1e-9)]))
     np.testing.assert_allclose(batch, [deg, 0.0, math.degrees(1e-9)], rtol=1e-9, atol=1e-9)
+
+
+@EXAMPLES
+@given(st.lists(st.tuples(angle, tilt_a, angle), min_size=1, max_size=8))
+def test_batched_matrices_are_the_independent_products(
+    triples: list[tuple[float, float, float]],
+) -> None:
+    """The one batched home of Z-Y-Z and Z-Y-X, against matrices built here by hand."""
+    angles = np.array(triples)
+    oat = np.stack([_rz(o) @ _ry(a) @ _rz(t) for o, a, t in triples])
+    rpy = np.stack([_rz(y) @ _ry(p) @ _rx(r) for r, p, y in triples])
+    np.testing.assert_allclose(matrices_from_oat(angles), oat, atol=1e-12)
+    np.testing.assert_allclose(matrices_from_rpy(angles), rpy, atol=1e-12)
+    rad = np.radians(angles[:, 0])
+    for batch, single in ((rotations_x, _rx), (rotations_y, _ry), (rotations_z, _rz)):
+        np.testing.assert_allclose(batch(rad), np.stack([single(d) for d in angles[:, 0]]),
+                                   atol=1e-12)  # fmt: skip
+    # a leading shape of more than one axis is kept
+    assert matrices_from_oat(angles.reshape(1, -1, 3)).shape == (1, len(triples), 3, 3)

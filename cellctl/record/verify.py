@@ -32,7 +32,8 @@ from cellctl.config import CellConfig, ConfigError, Recipe
 from cellctl.faults import CellFault, FaultCode, NotCalibrated, OutOfLimits, UnknownRecipe
 from cellctl.record.cycles import CycleRecord, Frame
 from cellctl.solver import Calibration, calibrate, check_limits, resolve_batch, solve_cycle
-from cellctl.transform import FloatArray, Transform, rotation_angles_deg
+from cellctl.transform import FloatArray, Transform
+from cellctl.transform_batch import matrices_from_oat, rotation_angles_deg
 
 TOLERANCE_MM = 1e-6
 TOLERANCE_DEG = 1e-6
@@ -403,24 +404,8 @@ def _matches_sent(group: list[_Fast], rotation: FloatArray,
         if isinstance(recorded, dict):
             with contextlib.suppress(KeyError, TypeError, ValueError):  # judge tells what it is
                 oat[k] = [float(recorded[key]) for key in "xyzoat"]
-    o, a, t = np.radians(oat[:, 3:]).T
-    sent = _rotations_z(o) @ _rotations_y(a) @ _rotations_z(t)  # Transform.from_oat, batched
+    sent = matrices_from_oat(oat[:, 3:])
     dt = np.linalg.norm(oat[:, :3] - translation, axis=-1)
     dr = rotation_angles_deg(np.swapaxes(sent, -1, -2) @ rotation)
     return np.asarray((dt <= 0.5 * TOLERANCE_MM) & (dr <= 0.5 * TOLERANCE_DEG))
 
-
-def _rotations_z(angle_rad: FloatArray) -> FloatArray:
-    """`rot_z` of each angle, (B, 3, 3)."""
-    c, s = np.cos(angle_rad), np.sin(angle_rad)
-    out = np.zeros((len(angle_rad), 3, 3))
-    out[:, 0, 0], out[:, 0, 1], out[:, 1, 0], out[:, 1, 1], out[:, 2, 2] = c, -s, s, c, 1.0
-    return out
-
-
-def _rotations_y(angle_rad: FloatArray) -> FloatArray:
-    """`rot_y` of each angle, (B, 3, 3)."""
-    c, s = np.cos(angle_rad), np.sin(angle_rad)
-    out = np.zeros((len(angle_rad), 3, 3))
-    out[:, 0, 0], out[:, 0, 2], out[:, 1, 1], out[:, 2, 0], out[:, 2, 2] = c, s, 1.0, -s, c
-    return out

@@ -1,0 +1,121 @@
+"""Rotations and Euler angles, vectorised over leading axes: the one home of the conventions.
+
+Modelled on pytransform3d's `batch_rotations`: every function takes arrays with any
+leading batch shape `...` and states its convention, shapes, units and singularities.
+`cellctl.transform` (one pose) and the replay's batch checks both call these, so a
+convention is written once.
+
+Conventions (SOLVER_NOTES.md, docs/solver.md): active rotations, right-handed frames,
+`R_XY` has {Y}'s axes as columns in {X}. Angles in radians unless a name ends in
+`_deg`; O-A-T and roll-pitch-yaw are degrees, as the robot and the operator see them.
+
+- Kawasaki O-A-T: Z-Y-Z Euler, `R = Rz(O) Ry(A) Rz(T)` (intrinsic). Singular at
+  `sin A = 0` (A = 0 or 180), where only O +- T is defined.
+- Roll-pitch-yaw: Z-Y-X, `R = Rz(yaw) Ry(pitch) Rx(roll)`, rotations about the fixed
+  axes x, then y, then z. Singular at `cos pitch = 0`, where only yaw -+ roll is defined.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+FloatArray = NDArray[np.float64]
+
+#: Below this |sin| of the middle angle an Euler triple is treated as singular. The
+#: extractions stay exact on either side of it, so it only has to be above rounding.
+SINGULAR_EPS = 1e-12
+
+
+def _about(angle_rad: ArrayLike, axis: int) -> FloatArray:
+    a = np.asarray(angle_rad, dtype=float)
+    c, s = np.cos(a), np.sin(a)
+    out = np.zeros((*a.shape, 3, 3))
+    i, j = (axis + 1) % 3, (axis + 2) % 3
+    out[..., axis, axis] = 1.0
+    out[..., i, i] = c
+    out[..., j, j] = c
+    out[..., j, i] = s
+    out[..., i, j] = -s
+    return out
+
+
+def rotations_x(angle_rad: ArrayLike) -> FloatArray:
+    """Active rotations about x, angles (...) in radians -> (..., 3, 3). No singularity."""
+    return _about(angle_rad, 0)
+
+
+def rotations_y(angle_rad: ArrayLike) -> FloatArray:
+    """Active rotations about y, angles (...) in radians -> (..., 3, 3). No singularity."""
+    return _about(angle_rad, 1)
+
+
+def rotations_z(angle_rad: ArrayLike) -> FloatArray:
+    """Active rotations about z, angles (...) in radians -> (..., 3, 3). No singularity."""
+    return _about(angle_rad, 2)
+
+
+def matrices_from_oat(oat_deg: ArrayLike) -> FloatArray:
+    """Kawasaki (O, A, T) in degrees (..., 3) -> `Rz(O) Ry(A) Rz(T)` (..., 3, 3).
+
+    Defined everywhere (the singularity is only in the inverse, `oat_angles`).
+    """
+    o, a, t = np.moveaxis(np.radians(np.asarray(oat_deg, dtype=float)), -1, 0)
+    return rotations_z(o) @ rotations_y(a) @ rotations_z(t)
+
+
+def matrices_from_rpy(rpy_deg: ArrayLike) -> FloatArray:
+    """(roll, pitch, yaw) ZYX in degrees (..., 3) -> `Rz(yaw) Ry(pitch) Rx(roll)` (..., 3, 3)."""
+    roll, pitch, yaw = np.moveaxis(np.radians(np.asarray(rpy_deg, dtype=float)), -1, 0)
+    return rotations_z(yaw) @ rotations_y(pitch) @ rotations_x(roll)
+
+
+def oat_angles(rotation: ArrayLike) -> FloatArray:
+    """Kawasaki (O, A, T) in degrees of rotations (..., 3, 3), shape (..., 3).
+
+    A in [0, 180], O and T in (-180, 180]. O and A come from the third column; T
+    from row 2 of `Rz(-O) R = Ry(A) Rz(T)`, which is `(sin T, cos T, 0)` for every A.
+    So T absorbs the rounding of O near the singularity and the angles rebuild R to
+    rounding error even there. At `sin A < SINGULAR_EPS` only O +- T is defined and
+    O is set to 0.
+    """
+    r = np.asarray(rotation, dtype=float)
+    sin_a = np.hypot(r[..., 0, 2], r[..., 1, 2])
+    a = np.arctan2(sin_a, r[..., 2, 2])
+    o = np.where(sin_a < SINGULAR_EPS, 0.0, np.arctan2(r[..., 1, 2], r[..., 0, 2]))
+    co, so = np.cos(o), np.sin(o)
+    t = np.arctan2(co * r[..., 1, 0] - so * r[..., 0, 0], co * r[..., 1, 1] - so * r[..., 0, 1])
+    return np.degrees(np.stack([o, a, t], axis=-1))
+
+
+def rpy_angles(rotation: ArrayLike) -> FloatArray:
+    """(roll, pitch, yaw) ZYX in degrees of rotations (..., 3, 3), shape (..., 3).
+
+    Pitch in [-90, 90], roll and yaw in (-180, 180]. Roll and pitch come from the
+    third row; yaw from column 2 of `R Rx(-roll) = Rz(yaw) Ry(pitch)`, which is
+    `(-sin yaw, cos yaw, 0)` for every pitch (exact at pitch +-90 too). At
+    `cos pitch < SINGULAR_EPS` roll is set to 0.
+    """
+    r = np.asarray(rotation, dtype=float)
+    cos_pitch = np.hypot(r[..., 0, 0], r[..., 1, 0])
+    pitch = np.arctan2(-r[..., 2, 0], cos_pitch)
+    roll = np.where(cos_pitch < SINGULAR_EPS, 0.0, np.arctan2(r[..., 2, 1], r[..., 2, 2]))
+    cr, sr = np.cos(roll), np.sin(roll)
+    yaw = np.arctan2(sr * r[..., 0, 2] - cr * r[..., 0, 1], cr * r[..., 1, 1] - sr * r[..., 1, 2])
+    return np.degrees(np.stack([roll, pitch, yaw], axis=-1))
+
+
+def rotation_angles_deg(rotation: ArrayLike) -> FloatArray:
+    """Angles of rotations (..., 3, 3) in degrees, [0, 180], shape (...).
+
+    From the axis sine and the trace with atan2, so accurate near 0 and 180 (acos of
+    the trace is not). No singularity; the axis is not returned.
+    """
+    r = np.asarray(rotation, dtype=float)
+    axis_sin = np.sqrt(
+        (r[..., 2, 1] - r[..., 1, 2]) ** 2
+        + (r[..., 0, 2] - r[..., 2, 0]) ** 2
+        + (r[..., 1, 0] - r[..., 0, 1]) ** 2
+    )
+    trace = r[..., 0, 0] + r[..., 1, 1] + r[..., 2, 2]
+    return np.asarray(np.degrees(np.arctan2(axis_sin, trace - 1.0)))
