@@ -207,6 +207,27 @@ class MocapConfig(_Model):
         return self.port if self.port is not None else MOCAP_DEFAULT_PORTS[self.source]
 
 
+class WorkArea(_Model):
+    """An axis-aligned box in the home tool frame {R0} (mm): where a casting's origin
+    must lie. Points too far from it to belong to such a casting are ignored."""
+
+    x: tuple[float, float]
+    y: tuple[float, float]
+    z: tuple[float, float]
+
+    @field_validator("x", "y", "z")
+    @classmethod
+    def _ordered(cls, v: tuple[float, float]) -> tuple[float, float]:
+        if not v[0] < v[1]:
+            raise ValueError(f"expected [min, max] with min < max, got {list(v)}")
+        return v
+
+
+#: The labelling tolerance in standard deviations of a pairwise distance (sqrt(2) sigma):
+#: a true distance falls outside with probability 2e-9 (docs/solver.md, "Labelling").
+LABELLING_SIGMAS = 6.0
+
+
 class SolverConfig(_Model):
     method: Literal["kabsch", "paper"] = "kabsch"
     #: marker noise per axis (mm), sets the labelling tolerance and residual checks
@@ -220,6 +241,8 @@ class SolverConfig(_Model):
     calibration_frames: Annotated[int, Field(ge=1)] = 100
     #: time allowed to collect a window of frames before MOCAP_LOST / MARKERS_INVALID
     measure_timeout: PositiveSeconds = 3.0
+    #: where a casting's origin must lie, in {R0}; None: anywhere in view
+    work_area: WorkArea | None = None
 
     @field_validator("up_axis")
     @classmethod
@@ -229,8 +252,8 @@ class SolverConfig(_Model):
         return v
 
     def labelling_tolerance(self, extra_mm: float = 0.0) -> float:
-        """Distance tolerance of the labelling (mm): max(1.5, 4 sqrt(2) sigma) + extra."""
-        return max(1.5, 4.0 * math.sqrt(2.0) * self.marker_sigma) + extra_mm
+        """Distance tolerance of the labelling (mm): max(1.5, 6 sqrt(2) sigma) + extra."""
+        return max(1.5, LABELLING_SIGMAS * math.sqrt(2.0) * self.marker_sigma) + extra_mm
 
 
 class CalibrationConfig(_Model):

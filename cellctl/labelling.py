@@ -1,46 +1,95 @@
 """Labelling: which unlabelled, unordered mocap point is which model marker.
 
-Interpretation tree (SOLVER_NOTES.md, "Marker labelling"): a partial assignment
-is extended only by a point whose distances to every point already assigned
-match the model within `tol = max(1.5, 4 sqrt(2) sigma) + casting tolerance`, so
-strays drop out. Every complete assignment is then fitted (Kabsch, one batched
-call for all frames) and kept only if
+One frame (`label_frames`): an interpretation tree (SOLVER_NOTES.md, "Marker
+labelling") extends a partial assignment only by a point whose distances to every
+point already assigned match the model within the labelling tolerance `tol`
+(`SolverConfig.labelling_tolerance`), so strays drop out. Every complete
+assignment is fitted (Kabsch, one batched call) and kept only if
 
 - the labelled points are not near-collinear (s2/s1 >= solver.collinear_ratio),
-- no marker residual exceeds `tol` and the RMS residual is within 3 sigma + the
-  casting tolerance,
+- no marker residual exceeds `tol`, and the residual sum of squares is within the
+  chi-square bound for the number of markers (`rms_limit`: a true frame is dropped
+  with probability FALSE_DROP_RATE),
 - the body z axis is within solver.max_tilt_deg of solver.up_axis (the up prior:
-  it resolves mirror layouts such as A/B or D/E swapped, which flip z).
+  it resolves mirror layouts such as A/B or D/E swapped, which flip z),
+- the body origin lies in the work area, when one is given.
 
-More than one physically different pose surviving is "ambiguous". Every refusal
-is a MarkersInvalid whose reason says what was wrong; no numpy error escapes.
-Several frames are labelled one by one and must agree (`average_frames`).
+More than one physically different pose surviving is "ambiguous". Two points closer
+than `2 tol` refuse the frame: either could be taken for the same ball (a ghost,
+a duplicate or a merged marker).
+
+A window of frames (`label_body`) labels one known body: one frame fully, then the
+others by carrying its labels to the nearest points (checked like a full labelling),
+falling back to the tree for a frame where that fails. The frames that agree are
+averaged; what the body consumed in each frame is returned as indices, so the next
+body (the tool markers, then the casting) is labelled among what is left
+(`leftover_points`), and `second_instance` refuses a window whose leftovers could be
+a second copy of the body. Every refusal is a MarkersInvalid whose reason says what
+was wrong; no numpy error escapes.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import ArrayLike
+from numpy.typing import ArrayLike, NDArray
 
 from cellctl.config import MarkerModel, SolverConfig
 from cellctl.faults import MarkersInvalid
 from cellctl.layout import spread_ratio
 from cellctl.registration import FloatArray, kabsch_batch, residuals_batch
-from cellctl.transform import Transform
 
-#: The RMS residual a fit may have, in units of solver.marker_sigma (plus tolerance).
-RMS_SIGMAS = 3.0
+BoolArray = NDArray[np.bool_]
+IntArray = NDArray[np.intp]
+
+#: Probability that the residual test drops a true frame (chi-square bound, per frame).
+FALSE_DROP_RATE = 1e-6
 #: Give up on a frame whose points allow more complete labellings than this.
 MAX_CANDIDATES = 64
 #: ... or whose interpretation tree grows beyond this many nodes (many strays).
 MAX_TREE_NODES = 20000
 #: A frame with more points than this is refused before any O(N^2) work.
 MAX_POINTS = 256
+#: Two points closer than this many labelling tolerances could both pass for one ball.
+GHOST_TOLERANCES = 2.0
+
+
+@dataclass(frozen=True)
+class RejectedFrame:
+    """A frame of a window left out of the average, and why."""
+
+    frame: int
+    reason: str
+
+    def __str__(self) -> str:
+        return f"frame {self.frame}: {self.reason}"
+
+
+@dataclass(frozen=True)
+class Region:
+    """An axis-aligned box of a frame {W} (e.g. the home tool frame {R0}), given in {C}:
+    where a body's origin must lie. `rotation`, `translation` are T_C_W; bounds in mm."""
+
+    rotation: FloatArray
+    translation: FloatArray
+    low: FloatArray
+    high: FloatArray
+
+    def contains(self, points_c: FloatArray) -> BoolArray:
+        """Points (..., 3) in {C} -> (...) bool, inside the box."""
+        w = (points_c - self.translation) @ self.rotation
+        return np.asarray(((w >= self.low) & (w <= self.high)).all(axis=-1))
+
+    def distance(self, points_c: FloatArray) -> FloatArray:
+        """Points (..., 3) in {C} -> (...) distance (mm) to the box, 0 inside."""
+        w = (points_c - self.translation) @ self.rotation
+        gap = np.maximum(np.maximum(self.low - w, w - self.high), 0.0)
+        return np.asarray(np.sqrt((gap * gap).sum(axis=-1)))
 
 
 @dataclass(frozen=True, eq=False)
@@ -60,14 +109,89 @@ class Labelled:
 
 @dataclass(frozen=True, eq=False)
 class Averaged:
-    """Labelled points averaged over the frames that agree."""
+    """One body labelled over a window: its points averaged over the frames that agree."""
 
     labels: tuple[str, ...]
+    #: (M, 3) mean of the used frames, model order
     points: FloatArray
-    frames_used: int
+    #: the frames averaged, ascending
+    used: tuple[int, ...]
     frames_total: int
-    #: why each unused frame was left out, "frame i: reason"
-    rejected: tuple[str, ...]
+    #: the frames left out, ascending, with why
+    rejected: tuple[RejectedFrame, ...]
+    #: per frame, the indices of the points labelled as this body (() when none)
+    consumed: tuple[tuple[int, ...], ...]
+
+    @property
+    def frames_used(self) -> int:
+        return len(self.used)
+
+
+@dataclass(frozen=True)
+class _Checks:
+    """The numbers the fit checks use, derived once from the config."""
+
+    labels: tuple[str, ...]
+    model: FloatArray
+    tol: float
+    rms_limit: float
+    up: FloatArray
+    max_tilt_deg: float
+    collinear_ratio: float
+    area: Region | None
+
+    @classmethod
+    def of(cls, model: MarkerModel, cfg: SolverConfig, tolerance_mm: float,
+           area: Region | None) -> _Checks:  # fmt: skip
+        up = np.asarray(cfg.up_axis, dtype=float)
+        labels = model.labels
+        return cls(labels, model.points(), cfg.labelling_tolerance(tolerance_mm),
+                   rms_limit(len(labels), cfg.marker_sigma, tolerance_mm), up / np.linalg.norm(up),
+                   cfg.max_tilt_deg, cfg.collinear_ratio, area)  # fmt: skip
+
+
+# --- the chi-square bound of the residual -------------------------------------------
+
+
+def chi2_sf(x: float, dof: int) -> float:
+    """P(X > x) for X chi-square with `dof` degrees of freedom (closed form, dof >= 1)."""
+    h = x / 2.0
+    if dof % 2 == 0:
+        term = total = 1.0
+        for i in range(1, dof // 2):
+            term *= h / i
+            total += term
+        return math.exp(-h) * total
+    total = math.erfc(math.sqrt(h))
+    term = math.sqrt(h) * math.exp(-h) / math.gamma(1.5)
+    for i in range(1, (dof - 1) // 2 + 1):
+        total += term
+        term *= h / (i + 0.5)
+    return total
+
+
+@functools.cache
+def chi2_quantile(p_exceed: float, dof: int) -> float:
+    """The x with P(X > x) = p_exceed, X chi-square with `dof` degrees of freedom."""
+    lo, hi = 0.0, 10.0 * dof + 200.0
+    for _ in range(100):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if chi2_sf(mid, dof) > p_exceed else (lo, mid)
+    return hi
+
+
+def rms_limit(markers: int, sigma: float, tolerance_mm: float = 0.0) -> float:
+    """The RMS residual a fit of `markers` markers may have (mm).
+
+    Under isotropic noise sigma the residual sum of squares of a rigid fit is
+    sigma^2 chi-square with 3M - 6 degrees of freedom; the bound is its quantile at
+    FALSE_DROP_RATE, as an RMS, plus the casting tolerance (which is not noise).
+    """
+    dof = max(1, 3 * markers - 6)
+    return sigma * math.sqrt(chi2_quantile(FALSE_DROP_RATE, dof) / markers) + tolerance_mm
+
+
+# --- one frame: the interpretation tree -----------------------------------------------
 
 
 @dataclass
@@ -97,8 +221,22 @@ def _as_points(frame: ArrayLike) -> FloatArray:
 
 
 def _distances(points: FloatArray) -> FloatArray:
-    diff = points[:, None, :] - points[None, :, :]
-    return np.asarray(np.sqrt(np.einsum("ijk,ijk->ij", diff, diff)))
+    """Pairwise distances of points (..., N, 3) -> (..., N, N)."""
+    diff = points[..., :, None, :] - points[..., None, :, :]
+    return np.asarray(np.sqrt(np.einsum("...ijk,...ijk->...ij", diff, diff)))
+
+
+def _ghost_problem(d: FloatArray, tol: float) -> str | None:
+    """Two points closer than GHOST_TOLERANCES tol: either could pass for the same ball."""
+    radius = GHOST_TOLERANCES * tol
+    close = np.triu(d < radius, k=1)
+    if not close.any():
+        return None
+    i, j = (int(v) for v in np.argwhere(close)[0])
+    return (
+        f"points {i} and {j} are {d[i, j]:.2f} mm apart, within {GHOST_TOLERANCES:g}x the "
+        f"labelling tolerance ({radius:.2f} mm): a ghost, duplicate or merged marker"
+    )
 
 
 def _masks(d: FloatArray, dm: FloatArray, tol: float) -> list[list[list[int]]]:
@@ -186,27 +324,20 @@ def _no_match_reason(
     return reason
 
 
-def _prepare(
-    frame: ArrayLike, labels: tuple[str, ...], dm: FloatArray, tol: float,
-    cfg: SolverConfig,
-) -> _Frame:  # fmt: skip
+def _prepare(frame: ArrayLike, checks: _Checks, dm: FloatArray, cfg: SolverConfig) -> _Frame:
     """Validate one frame and run its interpretation tree."""
     try:
         pts = _as_points(frame)
-        m = len(labels)
+        labels, m = checks.labels, len(checks.labels)
         if len(pts) < m:
             raise MarkersInvalid(
                 f"{len(pts)} points, the model needs {m} ({', '.join(labels)}): marker(s) missing"
             )
         d = _distances(pts)
-        close = d < tol
-        if np.count_nonzero(close) > len(pts):  # more than the diagonal
-            i, j = (int(v) for v in np.argwhere(np.triu(close, k=1))[0])
-            raise MarkersInvalid(
-                f"points {i} and {j} are {d[i, j]:.2f} mm apart, within the labelling "
-                f"tolerance {tol:.2f} mm (duplicate or merged marker)"
-            )
-        masks = _masks(d, dm, tol)
+        ghost = _ghost_problem(d, checks.tol)
+        if ghost is not None:
+            raise MarkersInvalid(ghost)
+        masks = _masks(d, dm, checks.tol)
         candidates, _ = _tree(masks, len(pts), m)
         if not candidates:
             raise MarkersInvalid(_no_match_reason(pts, labels, masks, cfg))
@@ -215,77 +346,79 @@ def _prepare(
     return _Frame(pts, candidates)
 
 
-def _candidate_problems(
-    labels: tuple[str, ...],
-    rotation: FloatArray,
-    residuals: FloatArray,
-    ratio: FloatArray,
-    cfg: SolverConfig,
-    tolerance_mm: float,
-) -> list[str | None]:
+def _fit(checks: _Checks, measured: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray,
+                                                           list[str | None]]:  # fmt: skip
+    """Kabsch fits of labelled sets (B, M, 3) and why each is refused (None: passes)."""
+    rot, trans, spread = kabsch_batch(checks.model, measured)
+    res = residuals_batch(checks.model, measured, rot, trans)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ratio = np.nan_to_num(np.sqrt(spread[:, 1] / spread[:, 0]))
+    return rot, trans, res, _candidate_problems(checks, rot, trans, res, ratio)
+
+
+def _candidate_problems(checks: _Checks, rotation: FloatArray, translation: FloatArray,
+                        residuals: FloatArray, ratio: FloatArray) -> list[str | None]:  # fmt: skip
     """Why each fit (batched over the first axis) is refused, None when it passes.
 
     `ratio` is the labelled points' spread ratio s2/s1.
     """
-    tol = cfg.labelling_tolerance(tolerance_mm)
-    rms_limit = RMS_SIGMAS * cfg.marker_sigma + tolerance_mm
+    tol, labels = checks.tol, checks.labels
     rms = np.sqrt(np.einsum("...m,...m->...", residuals, residuals) / residuals.shape[-1])
-    up = np.asarray(cfg.up_axis, dtype=float)
-    up = up / np.linalg.norm(up)
     with np.errstate(invalid="ignore"):
-        tilt = np.degrees(np.arccos(np.clip(rotation[..., :, 2] @ up, -1.0, 1.0)))
+        tilt = np.degrees(np.arccos(np.clip(rotation[..., :, 2] @ checks.up, -1.0, 1.0)))
     worst = np.argmax(np.nan_to_num(residuals, nan=np.inf), axis=-1)
     worst_res = np.take_along_axis(residuals, worst[..., None], axis=-1)[..., 0]
-    degenerate = ~(ratio >= cfg.collinear_ratio) | ~np.isfinite(rotation).all(axis=(-2, -1))
-    refused = degenerate | ~(worst_res <= tol) | ~(rms <= rms_limit) | ~(tilt <= cfg.max_tilt_deg)
+    degenerate = ~(ratio >= checks.collinear_ratio) | ~np.isfinite(rotation).all(axis=(-2, -1))
+    refused = (degenerate | ~(worst_res <= tol) | ~(rms <= checks.rms_limit)
+               | ~(tilt <= checks.max_tilt_deg))  # fmt: skip
+    outside = np.zeros(len(residuals), dtype=bool)
+    if checks.area is not None:
+        outside = ~checks.area.contains(translation)
+        refused |= outside
     out: list[str | None] = [None] * len(residuals)
     for b in np.flatnonzero(refused).tolist():
         if degenerate[b]:
             out[b] = (
                 f"the markers are near-collinear (spread ratio {ratio[b]:.3f} < "
-                f"{cfg.collinear_ratio})"
+                f"{checks.collinear_ratio})"
             )
         elif not worst_res[b] <= tol:
             out[b] = (
                 f"marker {labels[worst[b]]} is {worst_res[b]:.2f} mm off the model "
                 f"(tolerance {tol:.2f} mm)"
             )
-        elif not rms[b] <= rms_limit:
-            out[b] = f"RMS residual {rms[b]:.2f} mm exceeds {rms_limit:.2f} mm"
-        else:
+        elif not rms[b] <= checks.rms_limit:
+            out[b] = f"RMS residual {rms[b]:.2f} mm exceeds {checks.rms_limit:.2f} mm"
+        elif not tilt[b] <= checks.max_tilt_deg:
             out[b] = (
                 f"body z is {tilt[b]:.1f} deg from up (solver.max_tilt_deg "
-                f"{cfg.max_tilt_deg}): upside down or mirror-labelled"
+                f"{checks.max_tilt_deg}): upside down or mirror-labelled"
             )
+        else:
+            assert outside[b]
+            out[b] = "the body's origin is outside solver.work_area"
     return out
 
 
-def fit_problem(
-    labels: tuple[str, ...],
+def fit_checked(
+    model: MarkerModel,
     points: ArrayLike,
-    pose: Transform,
-    residuals: ArrayLike,
     cfg: SolverConfig,
     tolerance_mm: float = 0.0,
-) -> str | None:
-    """Why one fit of labelled points is refused (the labelling's checks), None if it passes."""
-    return _candidate_problems(
-        labels,
-        pose.rotation[None],
-        np.asarray(residuals, dtype=float)[None],
-        np.array([spread_ratio(np.asarray(points, dtype=float))]),
-        cfg,
-        tolerance_mm,
-    )[0]
+    area: Region | None = None,
+) -> tuple[FloatArray, FloatArray, FloatArray, str | None]:
+    """Kabsch fit of labelled points (M, 3), model order: `(R_C_body, t_C_body, residuals,
+    problem)`, the problem being why the labelling's checks refuse it (None: passes)."""
+    checks = _Checks.of(model, cfg, tolerance_mm, area)
+    rot, trans, res, problems = _fit(checks, np.asarray(points, dtype=float)[None])
+    return rot[0], trans[0], res[0], problems[0]
 
 
 def _decide(
     frame: _Frame,
-    labels: tuple[str, ...],
+    checks: _Checks,
     poses: tuple[FloatArray, FloatArray, FloatArray],
     problems: list[str | None],
-    model_pts: FloatArray,
-    tol: float,
 ) -> Labelled:
     """Pick the one surviving candidate of a frame, or say why there is none or several."""
     rot, _, res = poses
@@ -296,37 +429,35 @@ def _decide(
     order = sorted(alive, key=lambda i: float(np.mean(res[i] ** 2)))
     chosen = order[0]
     if len(order) > 1:
-        _check_one_pose(frame, labels, order, poses, model_pts, tol)
+        _check_one_pose(frame, checks, order, poses)
     idx = frame.candidates[chosen]
     return Labelled(
-        labels=labels,
+        labels=checks.labels,
         points=frame.points[list(idx)],
         indices=idx,
         rotation=rot[chosen],
         residuals=res[chosen],
-        strays=len(frame.points) - len(labels),
+        strays=len(frame.points) - len(checks.labels),
     )
 
 
 def _check_one_pose(
     frame: _Frame,
-    labels: tuple[str, ...],
+    checks: _Checks,
     order: list[int],
     poses: tuple[FloatArray, FloatArray, FloatArray],
-    model_pts: FloatArray,
-    tol: float,
 ) -> None:
     """Several labellings survive: fine if they place the body alike, else ambiguous."""
     rot, trans, _ = poses
     chosen = order[0]
-    placed = np.einsum("sij,mj->smi", rot[order], model_pts) + trans[order][:, None, :]
+    placed = np.einsum("sij,mj->smi", rot[order], checks.model) + trans[order][:, None, :]
     apart = np.linalg.norm(placed - placed[0], axis=-1).max(axis=-1)
-    if (apart > tol).any():
-        other = order[int(np.argmax(apart > tol))]
+    if (apart > checks.tol).any():
+        other = order[int(np.argmax(apart > checks.tol))]
         raise MarkersInvalid(
-            f"ambiguous: {_describe(labels, frame.candidates[chosen])} and "
-            f"{_describe(labels, frame.candidates[other])} both fit, placing the body up to "
-            f"{apart.max():.0f} mm apart; use a scalene layout or a fourth marker"
+            f"ambiguous: {_describe(checks.labels, frame.candidates[chosen])} and "
+            f"{_describe(checks.labels, frame.candidates[other])} both fit, placing the body up "
+            f"to {apart.max():.0f} mm apart; use a scalene layout or a fourth marker"
         )
 
 
@@ -334,30 +465,18 @@ def _describe(labels: tuple[str, ...], idx: tuple[int, ...]) -> str:
     return "{" + ", ".join(f"{lab}=p{i}" for lab, i in zip(labels, idx, strict=True)) + "}"
 
 
-def label_frames(
-    frames: Sequence[ArrayLike],
-    model: MarkerModel,
-    cfg: SolverConfig,
-    tolerance_mm: float = 0.0,
-) -> list[Labelled | MarkersInvalid]:
-    """Label each frame on its own; a frame that fails yields its MarkersInvalid."""
-    labels = model.labels
-    model_pts = model.points()
-    tol = cfg.labelling_tolerance(tolerance_mm)
-    dm = _distances(model_pts)
-    work = [_prepare(f, labels, dm, tol, cfg) for f in frames]
-    # all candidates of all frames in one batched fit
+def _label_full(frames: Sequence[ArrayLike], checks: _Checks,
+                cfg: SolverConfig) -> list[Labelled | MarkersInvalid]:  # fmt: skip
+    """The interpretation tree on each frame; every candidate of every frame in one fit."""
+    dm = _distances(checks.model)
+    work = [_prepare(f, checks, dm, cfg) for f in frames]
     pool = np.concatenate([np.zeros((0, 3)), *(w.points for w in work)])
     offsets = np.cumsum([0, *(len(w.points) for w in work)])
     index = [
         off + np.asarray(c) for w, off in zip(work, offsets, strict=False) for c in w.candidates
     ]
-    measured = pool[np.array(index, dtype=int).reshape(-1, len(labels))]
-    rot, trans, spread = kabsch_batch(model_pts, measured)
-    res = residuals_batch(model_pts, measured, rot, trans)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        ratio = np.sqrt(spread[:, 1] / spread[:, 0])
-    problems = _candidate_problems(labels, rot, res, np.nan_to_num(ratio), cfg, tolerance_mm)
+    measured = pool[np.array(index, dtype=int).reshape(-1, len(checks.labels))]
+    rot, trans, res, problems = _fit(checks, measured)
     out: list[Labelled | MarkersInvalid] = []
     start = 0
     for w in work:
@@ -367,22 +486,35 @@ def label_frames(
         sl = slice(start, start + len(w.candidates))
         start = sl.stop
         try:
-            out.append(
-                _decide(w, labels, (rot[sl], trans[sl], res[sl]), problems[sl], model_pts, tol)
-            )
+            out.append(_decide(w, checks, (rot[sl], trans[sl], res[sl]), problems[sl]))
         except MarkersInvalid as err:
             out.append(err)
     return out
 
 
+def label_frames(
+    frames: Sequence[ArrayLike],
+    model: MarkerModel,
+    cfg: SolverConfig,
+    tolerance_mm: float = 0.0,
+    area: Region | None = None,
+) -> list[Labelled | MarkersInvalid]:
+    """Label each frame on its own (the full tree); a frame that fails yields its refusal."""
+    return _label_full(frames, _Checks.of(model, cfg, tolerance_mm, area), cfg)
+
+
 def label_frame(
-    points: ArrayLike, model: MarkerModel, cfg: SolverConfig, tolerance_mm: float = 0.0
-) -> Labelled:
+    points: ArrayLike, model: MarkerModel, cfg: SolverConfig, tolerance_mm: float = 0.0,
+    area: Region | None = None,
+) -> Labelled:  # fmt: skip
     """Label one frame; raises MarkersInvalid (missing, ambiguous, degenerate, NaN, too few)."""
-    result = label_frames([points], model, cfg, tolerance_mm)[0]
+    result = label_frames([points], model, cfg, tolerance_mm, area)[0]
     if isinstance(result, MarkersInvalid):
         raise result
     return result
+
+
+# --- a window: one body ---------------------------------------------------------------
 
 
 def min_good_frames(total: int) -> int:
@@ -390,34 +522,117 @@ def min_good_frames(total: int) -> int:
     return max(1, math.ceil(total / 2))
 
 
-def _summary(failures: list[tuple[int, str]]) -> str:
-    counts = Counter(reason for _, reason in failures)
+def _summary(failures: list[RejectedFrame]) -> str:
+    counts = Counter(f.reason for f in failures)
     parts = [f"{n}x {reason}" if n > 1 else reason for reason, n in counts.most_common(3)]
     more = len(counts) - 3
     return "; ".join(parts) + (f"; and {more} other reason(s)" if more > 0 else "")
 
 
-def average_frames(
+def _stacked(frames: Sequence[ArrayLike]) -> tuple[FloatArray, BoolArray] | None:
+    """The window as one (K, N, 3) array of finite points and a (K, N) mask of real points
+    (NaN-padded where frames differ in size); None when any frame is malformed, so that
+    the per-frame path names what is wrong."""
+    try:
+        arr = np.asarray(frames, dtype=float)
+        if arr.ndim != 3:
+            raise ValueError
+    except ValueError:
+        try:
+            parts = [np.asarray(f, dtype=float) for f in frames]
+        except (TypeError, ValueError):
+            return None
+        if any(p.ndim != 2 or p.shape[1] != 3 for p in parts if p.size):
+            return None
+        arr = np.full((len(parts), max(len(p) for p in parts), 3), np.nan)
+        for k, p in enumerate(parts):
+            arr[k, : len(p)] = p.reshape(-1, 3)
+    except TypeError:
+        return None
+    if arr.shape[-1] != 3 or arr.shape[1] > MAX_POINTS:
+        return None
+    real = ~np.isnan(arr).all(axis=-1)
+    if not np.isfinite(arr[real]).all():
+        return None
+    return arr, real
+
+
+def _carry(reference: FloatArray, cloud: FloatArray, real: BoolArray,
+           checks: _Checks) -> tuple[IntArray, BoolArray]:  # fmt: skip
+    """Labels of a reference frame carried to every frame by nearest neighbour.
+
+    Returns per frame the point index of each marker (K, M) and whether the carry
+    holds (K,): each marker's nearest point within tol, all distinct, no ghost.
+    """
+    diff = cloud[:, None, :, :] - reference[None, :, None, :]
+    dist = np.sqrt(np.einsum("kmnj,kmnj->kmn", diff, diff))
+    dist[~np.broadcast_to(real[:, None, :], dist.shape)] = np.inf
+    nearest = dist.argmin(axis=-1)
+    closest = np.take_along_axis(dist, nearest[..., None], axis=-1)[..., 0]
+    ordered = np.sort(nearest, axis=-1)
+    distinct = ~(ordered[:, 1:] == ordered[:, :-1]).any(axis=-1)
+    pair = _distances(cloud)
+    pair[~(real[:, :, None] & real[:, None, :])] = np.inf
+    n = cloud.shape[1]
+    pair[:, np.arange(n), np.arange(n)] = np.inf
+    no_ghost = ~(pair < GHOST_TOLERANCES * checks.tol).any(axis=(-2, -1))
+    ok = (closest <= checks.tol).all(axis=-1) & distinct & no_ghost
+    return nearest, ok
+
+
+def label_body(
     frames: Sequence[ArrayLike],
     model: MarkerModel,
     cfg: SolverConfig,
     tolerance_mm: float = 0.0,
+    area: Region | None = None,
 ) -> Averaged:
-    """Label every frame, keep those that agree, average their points.
+    """Label one known body in a window of frames and average the frames that agree.
 
-    A frame is used when it labels and each of its markers lies within the
-    labelling tolerance of the per-marker median over the labelled frames (so a
-    frame with flipped labels, or taken while the body moved, drops out). At least
-    `min_good_frames(K)` frames must be used, else MarkersInvalid.
+    The first frame that labels fully is the reference; every frame takes its labels
+    by nearest neighbour when that passes the same checks as a full labelling, and
+    is labelled fully otherwise. A frame is used when it labels and each of its
+    markers lies within the labelling tolerance of the per-marker median over the
+    labelled frames (a frame with flipped labels, or taken while the body moved,
+    drops out). At least `min_good_frames(K)` frames must be used, else
+    MarkersInvalid. `Averaged.consumed` says which points of each frame are the body.
     """
     total = len(frames)
     if total == 0:
         raise MarkersInvalid("no marker frames to measure")
     need = min_good_frames(total)
-    tol = cfg.labelling_tolerance(tolerance_mm)
-    outcomes = label_frames(frames, model, cfg, tolerance_mm)
-    failures = [(i, o.reason) for i, o in enumerate(outcomes) if isinstance(o, MarkersInvalid)]
-    good = [(i, o) for i, o in enumerate(outcomes) if isinstance(o, Labelled)]
+    checks = _Checks.of(model, cfg, tolerance_mm, area)
+    outcomes: list[Labelled | MarkersInvalid | None] = [None] * total
+    stacked = _stacked(frames)
+    reference = None
+    for k in range(total if stacked is not None else 0):
+        first = _label_full([frames[k]], checks, cfg)[0]
+        outcomes[k] = first
+        if isinstance(first, Labelled):
+            reference = first
+            break
+    if stacked is not None and reference is not None:
+        cloud, real = stacked
+        nearest, ok = _carry(reference.points, cloud, real, checks)
+        carried = np.take_along_axis(cloud, nearest[..., None], axis=1)
+        rot, _, res, problems = _fit(checks, carried)
+        strays = real.sum(axis=-1) - len(checks.labels)
+        for k in np.flatnonzero(ok).tolist():
+            if problems[k] is None and outcomes[k] is None:
+                outcomes[k] = Labelled(checks.labels, carried[k], tuple(nearest[k].tolist()),
+                                       rot[k], res[k], int(strays[k]))  # fmt: skip
+    rest = [k for k, o in enumerate(outcomes) if o is None]
+    for k, o in zip(rest, _label_full([frames[k] for k in rest], checks, cfg), strict=True):
+        outcomes[k] = o
+    return _average(outcomes, checks, need)
+
+
+def _average(outcomes: Sequence[Labelled | MarkersInvalid | None], checks: _Checks,
+             need: int) -> Averaged:  # fmt: skip
+    total = len(outcomes)
+    failures = [RejectedFrame(k, o.reason) for k, o in enumerate(outcomes)
+                if isinstance(o, MarkersInvalid)]  # fmt: skip
+    good = [(k, o) for k, o in enumerate(outcomes) if isinstance(o, Labelled)]
     if len(good) < need:
         raise MarkersInvalid(
             f"only {len(good)} of {total} frames could be labelled (need {need}): "
@@ -425,21 +640,101 @@ def average_frames(
         )
     pts = np.stack([o.points for _, o in good])
     off = np.linalg.norm(pts - np.median(pts, axis=0), axis=-1).max(axis=-1)
-    agree = off <= tol
+    agree = off <= checks.tol
     if int(agree.sum()) < need:
         raise MarkersInvalid(
             f"labels disagree across frames: only {int(agree.sum())} of {total} frames agree "
-            f"within {tol:.2f} mm (need {need}); the body moved or labels flipped"
+            f"within {checks.tol:.2f} mm (need {need}); the body moved or labels flipped"
         )
     rejected = failures + [
-        (i, f"markers {off[k]:.2f} mm from the other frames'")
-        for k, (i, _) in enumerate(good)
-        if not agree[k]
+        RejectedFrame(k, f"markers {off[j]:.2f} mm from the other frames'")
+        for j, (k, _) in enumerate(good)
+        if not agree[j]
     ]
+    consumed: list[tuple[int, ...]] = [()] * total
+    for (k, o), a in zip(good, agree, strict=True):
+        if a:
+            consumed[k] = o.indices
     return Averaged(
-        labels=model.labels,
+        labels=checks.labels,
         points=pts[agree].mean(axis=0),
-        frames_used=int(agree.sum()),
+        used=tuple(k for (k, _), a in zip(good, agree, strict=True) if a),
         frames_total=total,
-        rejected=tuple(f"frame {i}: {reason}" for i, reason in sorted(rejected)),
+        rejected=tuple(sorted(rejected, key=lambda r: r.frame)),
+        consumed=tuple(consumed),
     )
+
+
+# --- what is left: a second copy of the body? -------------------------------------------
+
+
+def leftover_points(frames: Sequence[ArrayLike], body: Averaged) -> dict[int, FloatArray]:
+    """The points of each used frame (by frame index) that `body` did not consume.
+
+    Label the next known body among these (closed loop: the tool first, then the
+    casting); the indices that labelling reports refer to these arrays.
+    """
+    out: dict[int, FloatArray] = {}
+    for k in body.used:
+        pts = np.asarray(frames[k], dtype=float).reshape(-1, 3)
+        keep = np.ones(len(pts), dtype=bool)
+        keep[list(body.consumed[k])] = False
+        out[k] = pts[keep]
+    return out
+
+
+def second_instance(
+    leftovers: dict[int, FloatArray],
+    model: MarkerModel,
+    cfg: SolverConfig,
+    tolerance_mm: float = 0.0,
+    area: Region | None = None,
+) -> str | None:
+    """Why the window is ambiguous: points left over that could be a second copy of `model`.
+
+    `leftovers` are the used frames' points that no known body consumed. Two of them
+    at one of the model's pairwise distances (within the labelling tolerance), at the
+    same place in at least two of those frames (in the one frame when only one is
+    used), could be two markers of a second instance of the body whose other markers
+    are hidden: the body labelled may be the wrong one. Random strays do not repeat
+    from frame to frame; a casting does. With a work area, points too far from it to
+    belong to a body whose origin lies in it are ignored. None when nothing left over
+    could be one.
+    """
+    checks = _Checks.of(model, cfg, tolerance_mm, area)
+    tol = checks.tol
+    dm = _distances(checks.model)[np.triu_indices(len(checks.labels), k=1)]
+    reach = float(np.linalg.norm(checks.model, axis=-1).max()) + tol
+    kept = [(k, p) for k, p in leftovers.items() if len(p) >= 2]
+    if not kept:
+        return None
+    cloud = np.full((len(kept), max(len(p) for _, p in kept), 3), np.nan)
+    for row, (_, p) in enumerate(kept):
+        cloud[row, : len(p)] = p
+    real = ~np.isnan(cloud[..., 0])
+    if area is not None:
+        real &= area.distance(np.nan_to_num(cloud)) <= reach
+    d = _distances(cloud)
+    hit = (np.abs(d[..., None] - dm) <= tol).any(axis=-1) & real[:, :, None] & real[:, None, :]
+    hit = np.triu(hit, k=1)
+    if not hit.any():
+        return None
+    found = [(kept[r][0], cloud[r, i], cloud[r, j], float(d[r, i, j]))
+             for r, i, j in np.argwhere(hit).tolist()]  # fmt: skip
+    needed = min(2, len(leftovers))
+    for k, a, b, dist in found:
+        seen = {k}
+        for k2, a2, b2, _ in found:
+            if k2 not in seen and (
+                (np.linalg.norm(a - a2) <= tol and np.linalg.norm(b - b2) <= tol)
+                or (np.linalg.norm(a - b2) <= tol and np.linalg.norm(b - a2) <= tol)
+            ):
+                seen.add(k2)
+        if len(seen) >= needed:
+            return (
+                f"ambiguous: two points left over after labelling are {dist:.1f} mm apart (a "
+                f"distance of the model) in {len(seen)} frames: a second casting of this "
+                "recipe may be in view, so the one labelled may be the wrong one; clear the "
+                "view or set solver.work_area"
+            )
+    return None

@@ -28,7 +28,17 @@ from numpy.typing import ArrayLike
 
 from cellctl.config import CellConfig, Limits, MarkerModel, Recipe, SolverConfig, ToolConfig
 from cellctl.faults import CalibrationInvalid, MarkersInvalid, OutOfLimits
-from cellctl.labelling import Averaged, Labelled, average_frames, fit_problem, label_frame
+from cellctl.labelling import (
+    Averaged,
+    Labelled,
+    Region,
+    RejectedFrame,
+    fit_checked,
+    label_body,
+    label_frame,
+    leftover_points,
+    second_instance,
+)
 from cellctl.registration import FloatArray, Method, register, register_batch
 from cellctl.transform import Oat, Rpy, Transform, rot_z
 from cellctl.transform_batch import oat_angles, rotation_angles_deg
@@ -40,6 +50,7 @@ __all__ = [
     "CycleSolution",
     "Labelled",
     "Measurement",
+    "RejectedFrame",
     "SolutionOutOfLimits",
     "calibrate",
     "check_limits",
@@ -131,44 +142,57 @@ class Measurement:
     labels: tuple[str, ...]
     residuals_mm: dict[str, float]
     rms_mm: float
-    frames_used: int
+    #: the frames of the window that were averaged
+    used: tuple[int, ...]
     frames_total: int
     mean_markers: dict[str, tuple[float, float, float]]
-    rejected: tuple[str, ...]
+    rejected: tuple[RejectedFrame, ...]
+
+    @property
+    def frames_used(self) -> int:
+        return len(self.used)
 
 
-def measure(
-    frames: Sequence[ArrayLike], model: MarkerModel, cfg: SolverConfig, tolerance_mm: float = 0.0
-) -> Measurement:
-    """Label, average and register a window of frames; raises MarkersInvalid.
+def _registered(avg: Averaged, model: MarkerModel, cfg: SolverConfig, tolerance_mm: float,
+                area: Region | None) -> Measurement:  # fmt: skip
+    """Register a body's averaged markers; raises MarkersInvalid when they fail the checks.
 
     The markers are judged by their least-squares fit whatever the method (a check
     of the markers, not of the construction); the pose and residuals reported are
     those of `cfg.method`.
     """
-    avg = average_frames(frames, model, cfg, tolerance_mm)
-    model_pts = model.points()
-    pose, residuals = register(model_pts, avg.points)
-    problem = fit_problem(model.labels, avg.points, pose, residuals, cfg, tolerance_mm)
+    rotation, translation, residuals, problem = fit_checked(
+        model, avg.points, cfg, tolerance_mm, area
+    )
     if problem is not None:
         raise MarkersInvalid(f"averaged markers: {problem}")
+    pose = Transform(rotation, translation)
     order = _role_order(model.labels, cfg.method)
     if order is not None:
-        pose, in_roles = register(model_pts[order], avg.points[order], cfg.method)
+        pose, in_roles = register(model.points()[order], avg.points[order], cfg.method)
         residuals[order] = in_roles
+    labels = model.labels
     return Measurement(
         pose=pose,
-        labels=model.labels,
-        residuals_mm={k: float(r) for k, r in zip(model.labels, residuals, strict=True)},
+        labels=labels,
+        residuals_mm=dict(zip(labels, residuals.tolist(), strict=True)),
         rms_mm=float(np.sqrt(np.mean(residuals**2))),
-        frames_used=avg.frames_used,
+        used=avg.used,
         frames_total=avg.frames_total,
         mean_markers={
-            k: (float(p[0]), float(p[1]), float(p[2]))
-            for k, p in zip(model.labels, avg.points, strict=True)
+            k: (p[0], p[1], p[2]) for k, p in zip(labels, avg.points.tolist(), strict=True)
         },
         rejected=avg.rejected,
     )
+
+
+def measure(
+    frames: Sequence[ArrayLike], model: MarkerModel, cfg: SolverConfig, tolerance_mm: float = 0.0,
+    area: Region | None = None,
+) -> Measurement:  # fmt: skip
+    """Label one body in a window, average and register it; raises MarkersInvalid."""
+    avg = label_body(frames, model, cfg, tolerance_mm, area)
+    return _registered(avg, model, cfg, tolerance_mm, area)
 
 
 # --- calibration ------------------------------------------------------------------
@@ -322,6 +346,15 @@ def calibrate(frames: Sequence[ArrayLike], cfg: CellConfig) -> Calibration:
 # --- cycles -----------------------------------------------------------------------
 
 
+def work_region(cfg: CellConfig, calibration: Calibration) -> Region | None:
+    """`solver.work_area` (a box in {R0}) placed in {C} by the calibration; None if unset."""
+    area = cfg.solver.work_area
+    if area is None:
+        return None
+    low, high = np.array([area.x, area.y, area.z], dtype=float).T
+    return Region(calibration.T_C_R0.rotation, calibration.T_C_R0.translation, low, high)
+
+
 @dataclass(frozen=True, eq=False)
 class CycleSolution:
     """One cycle's answer: the valve pose and the tool motion relative to home."""
@@ -334,11 +367,16 @@ class CycleSolution:
     labels: tuple[str, ...]
     residuals_mm: dict[str, float]
     rms_mm: float
-    frames_used: int
+    #: the frames of the window that were averaged
+    used: tuple[int, ...]
     frames_total: int
     mean_markers: dict[str, tuple[float, float, float]]
-    #: why frames of the window were left out, "frame i: reason"
-    rejected: tuple[str, ...]
+    #: the frames of the window left out, with why
+    rejected: tuple[RejectedFrame, ...]
+
+    @property
+    def frames_used(self) -> int:
+        return len(self.used)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-safe, for the cycle record."""
@@ -351,9 +389,10 @@ class CycleSolution:
             "residuals_mm": dict(self.residuals_mm),
             "rms_mm": self.rms_mm,
             "frames_used": self.frames_used,
+            "used_frames": list(self.used),
             "frames_total": self.frames_total,
             "mean_markers": {k: list(v) for k, v in self.mean_markers.items()},
-            "rejected": list(self.rejected),
+            "rejected": [{"frame": r.frame, "reason": r.reason} for r in self.rejected],
         }
 
 
@@ -370,12 +409,24 @@ def solve_cycle(
 ) -> CycleSolution:
     """The motion that puts the plate over the valve seen in `frames`.
 
-    Raises MarkersInvalid (labelling / fit), CalibrationInvalid (calibration from
-    another rod model or method), SolutionOutOfLimits (an OutOfLimits).
+    The casting is labelled among the points (its origin in `solver.work_area` when
+    one is set), and the window is refused as ambiguous when what is left over could
+    be a second casting of the recipe. Raises MarkersInvalid (labelling / fit),
+    CalibrationInvalid (calibration from another rod model or method),
+    SolutionOutOfLimits (an OutOfLimits).
     """
     calibration.check_matches(cfg)
-    m = measure(frames, recipe.markers, cfg.solver, recipe.tolerance)
-    motion = calibration.T_C_R0.inverse() @ m.pose @ tool_target(recipe, cfg.tool)
+    area = work_region(cfg, calibration)
+    model, tolerance = recipe.markers, recipe.tolerance
+    avg = label_body(frames, model, cfg.solver, tolerance, area)
+    ambiguous = second_instance(leftover_points(frames, avg), model, cfg.solver, tolerance, area)
+    if ambiguous is not None:
+        raise MarkersInvalid(ambiguous)
+    m = _registered(avg, model, cfg.solver, tolerance, area)
+    cal = calibration.T_C_R0
+    rotation, translation = motions_batch(cal.rotation, cal.translation, m.pose.rotation,
+                                          m.pose.translation, tool_target(recipe, cfg.tool))
+    motion = Transform(rotation, translation)
     solution = CycleSolution(
         T_C_V=m.pose,
         motion=motion,
@@ -384,7 +435,7 @@ def solve_cycle(
         labels=m.labels,
         residuals_mm=m.residuals_mm,
         rms_mm=m.rms_mm,
-        frames_used=m.frames_used,
+        used=m.used,
         frames_total=m.frames_total,
         mean_markers=m.mean_markers,
         rejected=m.rejected,

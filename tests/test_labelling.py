@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 
 from cellctl.config import MarkerModel, SolverConfig
 from cellctl.faults import MarkersInvalid
-from cellctl.labelling import average_frames, label_frame, label_frames, min_good_frames
+from cellctl.labelling import label_body, label_frame, label_frames, min_good_frames
 from cellctl.transform import Transform
 
 #: per test, not a global profile: other test files keep their own settings
@@ -216,24 +216,25 @@ def test_near_collinear_model_match_is_refused() -> None:
 def test_casting_tolerance_widens_the_match() -> None:
     rng = np.random.default_rng(8)
     pose = upright_pose(rng)
-    cast = VALVE.points() + np.array([[0, 0, 0], [0, 0, 0], [0, 4.0, 0]])  # C cast 4 mm off
+    cast = VALVE.points() + np.array([[0, 0, 0], [0, 0, 0], [0, 6.0, 0]])  # C cast 6 mm off
     cloud = pose.apply(cast)
     with pytest.raises(MarkersInvalid, match=r"marker\(s\) C not found"):
         label_frame(cloud, VALVE, CFG, tolerance_mm=0.0)
     assert label_frame(cloud, VALVE, CFG, tolerance_mm=2.0).labels == ("A", "B", "C")
 
 
-def test_rms_over_three_sigma_is_refused() -> None:
-    """Residuals within the tolerance each, but too large together for the stated noise."""
+def test_rms_over_the_chi_square_bound_is_refused() -> None:
+    """Residuals within the tolerance each, but too large together for the stated noise:
+    for 4 markers the bound is sigma sqrt(chi2_6(1 - 1e-6) / 4) = 3.09 sigma."""
     rng = np.random.default_rng(9)
     pose = upright_pose(rng)
     # out of plane and orthogonal to every rigid motion: the fit keeps it as residuals
     bend = 0.33 * np.array([2.0, 2.0, -5.0, 1.0])  # max 1.65 mm, RMS 0.96 mm
     bent = ROD.points() + np.c_[np.zeros((4, 2)), bend]
-    cfg = CFG.model_copy(update={"marker_sigma": 0.3})  # tol 1.70 mm, RMS limit 0.90 mm
-    with pytest.raises(MarkersInvalid, match=r"RMS residual 0.96 mm exceeds 0.90 mm"):
+    cfg = CFG.model_copy(update={"marker_sigma": 0.3})  # tol 2.55 mm, RMS limit 0.93 mm
+    with pytest.raises(MarkersInvalid, match=r"RMS residual 0.96 mm exceeds 0.93 mm"):
         label_frame(pose.apply(bent), ROD, cfg)
-    loose = cfg.model_copy(update={"marker_sigma": 0.34})  # RMS limit 1.02 mm
+    loose = cfg.model_copy(update={"marker_sigma": 0.34})  # RMS limit 1.05 mm
     np.testing.assert_allclose(label_frame(pose.apply(bent), ROD, loose).residuals,
                                np.abs(bend), atol=1e-3)  # fmt: skip
 
@@ -267,10 +268,12 @@ def test_average_keeps_the_majority_and_reports_the_rest() -> None:
     frames[3] = frames[3][:3]  # a dropout
     moved = Transform.from_translation(0, 0, 40) @ pose  # body moved during the window
     frames[7] = observe(rng, moved, ROD, 0.4)[0]
-    avg = average_frames(frames, ROD, CFG)
+    avg = label_body(frames, ROD, CFG)
     assert avg.frames_used == 8 and avg.frames_total == 10
-    assert [r.split(":")[0] for r in avg.rejected] == ["frame 3", "frame 7"]
-    assert "from the other frames" in avg.rejected[1]
+    assert [r.frame for r in avg.rejected] == [3, 7]
+    assert avg.used == (0, 1, 2, 4, 5, 6, 8, 9)
+    assert "from the other frames" in avg.rejected[1].reason
+    assert str(avg.rejected[0]).startswith("frame 3: ")
     # the mean of 8 frames at sigma 0.4 is within ~0.14 mm per axis of the truth
     assert np.abs(avg.points - pose.apply(ROD.points())).max() < 0.8
 
@@ -281,11 +284,11 @@ def test_average_needs_a_majority_of_frames() -> None:
     pose = upright_pose(rng)
     good = [observe(rng, pose, VALVE, 0.2)[0] for _ in range(10)]
     bad = [g[:2] for g in good]
-    assert average_frames(good[:5] + bad[:5], VALVE, CFG).frames_used == 5
+    assert label_body(good[:5] + bad[:5], VALVE, CFG).frames_used == 5
     with pytest.raises(MarkersInvalid, match=r"only 4 of 10 frames could be labelled \(need 5\)"):
-        average_frames(good[:4] + bad[:6], VALVE, CFG)
+        label_body(good[:4] + bad[:6], VALVE, CFG)
     with pytest.raises(MarkersInvalid, match="no marker frames"):
-        average_frames([], VALVE, CFG)
+        label_body([], VALVE, CFG)
 
 
 def test_frames_that_disagree_by_more_than_half_are_refused() -> None:
@@ -295,4 +298,4 @@ def test_frames_that_disagree_by_more_than_half_are_refused() -> None:
     frames = [observe(rng, p, VALVE, 0.2)[0] for p in [a] * 5 + [b] * 5]
     frames += [observe(rng, Transform.from_translation(0, 60, 0) @ a, VALVE)[0]]
     with pytest.raises(MarkersInvalid, match="labels disagree across frames"):
-        average_frames(frames, VALVE, CFG)
+        label_body(frames, VALVE, CFG)

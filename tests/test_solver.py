@@ -290,7 +290,7 @@ def test_a_window_with_bad_frames_reports_them_and_stays_json_safe() -> None:
     frames[5] = np.array([[math.nan, 0.0, 0.0]] * 4)
     sol = solve_cycle(frames, cfg.recipes[7], cal, cfg)
     assert sol.frames_used == 8 and sol.frames_total == 10
-    assert [r.split(":")[0] for r in sol.rejected] == ["frame 2", "frame 5"]
+    assert [r.frame for r in sol.rejected] == [2, 5]
     doc = json.loads(json.dumps(sol.to_dict(), allow_nan=False))
     assert doc["oat"] == sol.oat._asdict() and doc["labels"] == ["A", "B", "C"]
     assert Transform.from_list(doc["motion"]).distance_to(sol.motion) == (0.0, 0.0)

@@ -19,7 +19,6 @@ Two ways to re-solve, with the same verdicts:
 from __future__ import annotations
 
 import contextlib
-import re
 from collections import defaultdict
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -43,7 +42,6 @@ MEAN_TOLERANCE_MM = 1e-9
 SOLVER_FAULTS = frozenset({FaultCode.MARKERS_INVALID, FaultCode.OUT_OF_LIMITS,
                            FaultCode.UNKNOWN_RECIPE, FaultCode.NOT_CALIBRATED,
                            FaultCode.CALIBRATION_INVALID})
-_REJECTED_FRAME = re.compile(r"^frame (\d+):")
 _KEYS = 1024  #: recorded dicts whose cache key is remembered
 
 
@@ -300,9 +298,9 @@ def _fast_inputs(index: int, job: _Job) -> _Fast | None:
     try:
         labels = tuple(solution["labels"])
         target = np.array([solution["mean_markers"][label] for label in labels], dtype=float)
-        rejected = {int(m.group(1)) for r in solution["rejected"]
-                    if (m := _REJECTED_FRAME.match(str(r)))}
-        used = [f for k, f in enumerate(cycle.measure) if k not in rejected]
+        frames = cycle.measure
+        # older recordings have no used_frames (KeyError): the full re-solve decides them
+        used = [frames[k] for k in solution["used_frames"] if 0 <= k < len(frames)]
         if labels != recipe.markers.labels or len(used) != solution["frames_used"] or not used:
             return None
         try:
