@@ -128,8 +128,8 @@ class Averaged:
 
 
 @dataclass(frozen=True)
-class _Checks:
-    """The numbers the fit checks use, derived once from the config."""
+class Body:
+    """A known body to label: its model and the numbers its checks use, derived once."""
 
     labels: tuple[str, ...]
     model: FloatArray
@@ -141,8 +141,10 @@ class _Checks:
     area: Region | None
 
     @classmethod
-    def of(cls, model: MarkerModel, cfg: SolverConfig, tolerance_mm: float,
-           area: Region | None) -> _Checks:  # fmt: skip
+    def of(cls, model: MarkerModel, cfg: SolverConfig, tolerance_mm: float = 0.0,
+           area: Region | None = None) -> Body:  # fmt: skip
+        """`tolerance_mm`: the casting tolerance (0 for the rod); `area`: where the body's
+        origin must lie (None: anywhere)."""
         up = np.asarray(cfg.up_axis, dtype=float)
         labels = model.labels
         return cls(labels, model.points(), cfg.labelling_tolerance(tolerance_mm),
@@ -324,20 +326,20 @@ def _no_match_reason(
     return reason
 
 
-def _prepare(frame: ArrayLike, checks: _Checks, dm: FloatArray, cfg: SolverConfig) -> _Frame:
+def _prepare(frame: ArrayLike, body: Body, dm: FloatArray, cfg: SolverConfig) -> _Frame:
     """Validate one frame and run its interpretation tree."""
     try:
         pts = _as_points(frame)
-        labels, m = checks.labels, len(checks.labels)
+        labels, m = body.labels, len(body.labels)
         if len(pts) < m:
             raise MarkersInvalid(
                 f"{len(pts)} points, the model needs {m} ({', '.join(labels)}): marker(s) missing"
             )
         d = _distances(pts)
-        ghost = _ghost_problem(d, checks.tol)
+        ghost = _ghost_problem(d, body.tol)
         if ghost is not None:
             raise MarkersInvalid(ghost)
-        masks = _masks(d, dm, checks.tol)
+        masks = _masks(d, dm, body.tol)
         candidates, _ = _tree(masks, len(pts), m)
         if not candidates:
             raise MarkersInvalid(_no_match_reason(pts, labels, masks, cfg))
@@ -346,53 +348,53 @@ def _prepare(frame: ArrayLike, checks: _Checks, dm: FloatArray, cfg: SolverConfi
     return _Frame(pts, candidates)
 
 
-def _fit(checks: _Checks, measured: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray,
+def _fit(body: Body, measured: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray,
                                                            list[str | None]]:  # fmt: skip
     """Kabsch fits of labelled sets (B, M, 3) and why each is refused (None: passes)."""
-    rot, trans, spread = kabsch_batch(checks.model, measured)
-    res = residuals_batch(checks.model, measured, rot, trans)
+    rot, trans, spread = kabsch_batch(body.model, measured)
+    res = residuals_batch(body.model, measured, rot, trans)
     with np.errstate(invalid="ignore", divide="ignore"):
-        ratio = np.nan_to_num(np.sqrt(spread[:, 1] / spread[:, 0]))
-    return rot, trans, res, _candidate_problems(checks, rot, trans, res, ratio)
+        ratio = np.sqrt(spread[:, 1] / spread[:, 0])  # NaN counts as degenerate
+    return rot, trans, res, _candidate_problems(body, rot, trans, res, ratio)
 
 
-def _candidate_problems(checks: _Checks, rotation: FloatArray, translation: FloatArray,
+def _candidate_problems(body: Body, rotation: FloatArray, translation: FloatArray,
                         residuals: FloatArray, ratio: FloatArray) -> list[str | None]:  # fmt: skip
     """Why each fit (batched over the first axis) is refused, None when it passes.
 
     `ratio` is the labelled points' spread ratio s2/s1.
     """
-    tol, labels = checks.tol, checks.labels
+    tol, labels = body.tol, body.labels
     rms = np.sqrt(np.einsum("...m,...m->...", residuals, residuals) / residuals.shape[-1])
     with np.errstate(invalid="ignore"):
-        tilt = np.degrees(np.arccos(np.clip(rotation[..., :, 2] @ checks.up, -1.0, 1.0)))
-    worst = np.argmax(np.nan_to_num(residuals, nan=np.inf), axis=-1)
+        tilt = np.degrees(np.arccos(np.clip(rotation[..., :, 2] @ body.up, -1.0, 1.0)))
+    worst = np.argmax(residuals, axis=-1)  # NaN only in a degenerate fit, reported as such
     worst_res = np.take_along_axis(residuals, worst[..., None], axis=-1)[..., 0]
-    degenerate = ~(ratio >= checks.collinear_ratio) | ~np.isfinite(rotation).all(axis=(-2, -1))
-    refused = (degenerate | ~(worst_res <= tol) | ~(rms <= checks.rms_limit)
-               | ~(tilt <= checks.max_tilt_deg))  # fmt: skip
+    degenerate = ~(ratio >= body.collinear_ratio) | ~np.isfinite(rotation).all(axis=(-2, -1))
+    refused = (degenerate | ~(worst_res <= tol) | ~(rms <= body.rms_limit)
+               | ~(tilt <= body.max_tilt_deg))  # fmt: skip
     outside = np.zeros(len(residuals), dtype=bool)
-    if checks.area is not None:
-        outside = ~checks.area.contains(translation)
+    if body.area is not None:
+        outside = ~body.area.contains(translation)
         refused |= outside
     out: list[str | None] = [None] * len(residuals)
     for b in np.flatnonzero(refused).tolist():
         if degenerate[b]:
             out[b] = (
                 f"the markers are near-collinear (spread ratio {ratio[b]:.3f} < "
-                f"{checks.collinear_ratio})"
+                f"{body.collinear_ratio})"
             )
         elif not worst_res[b] <= tol:
             out[b] = (
                 f"marker {labels[worst[b]]} is {worst_res[b]:.2f} mm off the model "
                 f"(tolerance {tol:.2f} mm)"
             )
-        elif not rms[b] <= checks.rms_limit:
-            out[b] = f"RMS residual {rms[b]:.2f} mm exceeds {checks.rms_limit:.2f} mm"
-        elif not tilt[b] <= checks.max_tilt_deg:
+        elif not rms[b] <= body.rms_limit:
+            out[b] = f"RMS residual {rms[b]:.2f} mm exceeds {body.rms_limit:.2f} mm"
+        elif not tilt[b] <= body.max_tilt_deg:
             out[b] = (
                 f"body z is {tilt[b]:.1f} deg from up (solver.max_tilt_deg "
-                f"{checks.max_tilt_deg}): upside down or mirror-labelled"
+                f"{body.max_tilt_deg}): upside down or mirror-labelled"
             )
         else:
             assert outside[b]
@@ -400,23 +402,17 @@ def _candidate_problems(checks: _Checks, rotation: FloatArray, translation: Floa
     return out
 
 
-def fit_checked(
-    model: MarkerModel,
-    points: ArrayLike,
-    cfg: SolverConfig,
-    tolerance_mm: float = 0.0,
-    area: Region | None = None,
-) -> tuple[FloatArray, FloatArray, FloatArray, str | None]:
+def fit_checked(points: ArrayLike, body: Body) -> tuple[FloatArray, FloatArray, FloatArray,
+                                                         str | None]:  # fmt: skip
     """Kabsch fit of labelled points (M, 3), model order: `(R_C_body, t_C_body, residuals,
     problem)`, the problem being why the labelling's checks refuse it (None: passes)."""
-    checks = _Checks.of(model, cfg, tolerance_mm, area)
-    rot, trans, res, problems = _fit(checks, np.asarray(points, dtype=float)[None])
+    rot, trans, res, problems = _fit(body, np.asarray(points, dtype=float)[None])
     return rot[0], trans[0], res[0], problems[0]
 
 
 def _decide(
     frame: _Frame,
-    checks: _Checks,
+    body: Body,
     poses: tuple[FloatArray, FloatArray, FloatArray],
     problems: list[str | None],
 ) -> Labelled:
@@ -429,34 +425,34 @@ def _decide(
     order = sorted(alive, key=lambda i: float(np.mean(res[i] ** 2)))
     chosen = order[0]
     if len(order) > 1:
-        _check_one_pose(frame, checks, order, poses)
+        _check_one_pose(frame, body, order, poses)
     idx = frame.candidates[chosen]
     return Labelled(
-        labels=checks.labels,
+        labels=body.labels,
         points=frame.points[list(idx)],
         indices=idx,
         rotation=rot[chosen],
         residuals=res[chosen],
-        strays=len(frame.points) - len(checks.labels),
+        strays=len(frame.points) - len(body.labels),
     )
 
 
 def _check_one_pose(
     frame: _Frame,
-    checks: _Checks,
+    body: Body,
     order: list[int],
     poses: tuple[FloatArray, FloatArray, FloatArray],
 ) -> None:
     """Several labellings survive: fine if they place the body alike, else ambiguous."""
     rot, trans, _ = poses
     chosen = order[0]
-    placed = np.einsum("sij,mj->smi", rot[order], checks.model) + trans[order][:, None, :]
+    placed = np.einsum("sij,mj->smi", rot[order], body.model) + trans[order][:, None, :]
     apart = np.linalg.norm(placed - placed[0], axis=-1).max(axis=-1)
-    if (apart > checks.tol).any():
-        other = order[int(np.argmax(apart > checks.tol))]
+    if (apart > body.tol).any():
+        other = order[int(np.argmax(apart > body.tol))]
         raise MarkersInvalid(
-            f"ambiguous: {_describe(checks.labels, frame.candidates[chosen])} and "
-            f"{_describe(checks.labels, frame.candidates[other])} both fit, placing the body up "
+            f"ambiguous: {_describe(body.labels, frame.candidates[chosen])} and "
+            f"{_describe(body.labels, frame.candidates[other])} both fit, placing the body up "
             f"to {apart.max():.0f} mm apart; use a scalene layout or a fourth marker"
         )
 
@@ -465,18 +461,18 @@ def _describe(labels: tuple[str, ...], idx: tuple[int, ...]) -> str:
     return "{" + ", ".join(f"{lab}=p{i}" for lab, i in zip(labels, idx, strict=True)) + "}"
 
 
-def _label_full(frames: Sequence[ArrayLike], checks: _Checks,
+def _label_full(frames: Sequence[ArrayLike], body: Body,
                 cfg: SolverConfig) -> list[Labelled | MarkersInvalid]:  # fmt: skip
     """The interpretation tree on each frame; every candidate of every frame in one fit."""
-    dm = _distances(checks.model)
-    work = [_prepare(f, checks, dm, cfg) for f in frames]
+    dm = _distances(body.model)
+    work = [_prepare(f, body, dm, cfg) for f in frames]
     pool = np.concatenate([np.zeros((0, 3)), *(w.points for w in work)])
     offsets = np.cumsum([0, *(len(w.points) for w in work)])
     index = [
         off + np.asarray(c) for w, off in zip(work, offsets, strict=False) for c in w.candidates
     ]
-    measured = pool[np.array(index, dtype=int).reshape(-1, len(checks.labels))]
-    rot, trans, res, problems = _fit(checks, measured)
+    measured = pool[np.array(index, dtype=int).reshape(-1, len(body.labels))]
+    rot, trans, res, problems = _fit(body, measured)
     out: list[Labelled | MarkersInvalid] = []
     start = 0
     for w in work:
@@ -486,7 +482,7 @@ def _label_full(frames: Sequence[ArrayLike], checks: _Checks,
         sl = slice(start, start + len(w.candidates))
         start = sl.stop
         try:
-            out.append(_decide(w, checks, (rot[sl], trans[sl], res[sl]), problems[sl]))
+            out.append(_decide(w, body, (rot[sl], trans[sl], res[sl]), problems[sl]))
         except MarkersInvalid as err:
             out.append(err)
     return out
@@ -500,7 +496,7 @@ def label_frames(
     area: Region | None = None,
 ) -> list[Labelled | MarkersInvalid]:
     """Label each frame on its own (the full tree); a frame that fails yields its refusal."""
-    return _label_full(frames, _Checks.of(model, cfg, tolerance_mm, area), cfg)
+    return _label_full(frames, Body.of(model, cfg, tolerance_mm, area), cfg)
 
 
 def label_frame(
@@ -558,7 +554,7 @@ def _stacked(frames: Sequence[ArrayLike]) -> tuple[FloatArray, BoolArray] | None
 
 
 def _carry(reference: FloatArray, cloud: FloatArray, real: BoolArray,
-           checks: _Checks) -> tuple[IntArray, BoolArray]:  # fmt: skip
+           body: Body) -> tuple[IntArray, BoolArray]:  # fmt: skip
     """Labels of a reference frame carried to every frame by nearest neighbour.
 
     Returns per frame the point index of each marker (K, M) and whether the carry
@@ -575,18 +571,12 @@ def _carry(reference: FloatArray, cloud: FloatArray, real: BoolArray,
     pair[~(real[:, :, None] & real[:, None, :])] = np.inf
     n = cloud.shape[1]
     pair[:, np.arange(n), np.arange(n)] = np.inf
-    no_ghost = ~(pair < GHOST_TOLERANCES * checks.tol).any(axis=(-2, -1))
-    ok = (closest <= checks.tol).all(axis=-1) & distinct & no_ghost
+    no_ghost = ~(pair < GHOST_TOLERANCES * body.tol).any(axis=(-2, -1))
+    ok = (closest <= body.tol).all(axis=-1) & distinct & no_ghost
     return nearest, ok
 
 
-def label_body(
-    frames: Sequence[ArrayLike],
-    model: MarkerModel,
-    cfg: SolverConfig,
-    tolerance_mm: float = 0.0,
-    area: Region | None = None,
-) -> Averaged:
+def label_body(frames: Sequence[ArrayLike], body: Body, cfg: SolverConfig) -> Averaged:
     """Label one known body in a window of frames and average the frames that agree.
 
     The first frame that labels fully is the reference; every frame takes its labels
@@ -601,33 +591,33 @@ def label_body(
     if total == 0:
         raise MarkersInvalid("no marker frames to measure")
     need = min_good_frames(total)
-    checks = _Checks.of(model, cfg, tolerance_mm, area)
     outcomes: list[Labelled | MarkersInvalid | None] = [None] * total
     stacked = _stacked(frames)
     reference = None
     for k in range(total if stacked is not None else 0):
-        first = _label_full([frames[k]], checks, cfg)[0]
+        first = _label_full([frames[k]], body, cfg)[0]
         outcomes[k] = first
         if isinstance(first, Labelled):
             reference = first
             break
     if stacked is not None and reference is not None:
         cloud, real = stacked
-        nearest, ok = _carry(reference.points, cloud, real, checks)
+        nearest, ok = _carry(reference.points, cloud, real, body)
         carried = np.take_along_axis(cloud, nearest[..., None], axis=1)
-        rot, _, res, problems = _fit(checks, carried)
-        strays = real.sum(axis=-1) - len(checks.labels)
+        rot, _, res, problems = _fit(body, carried)
+        strays = real.sum(axis=-1) - len(body.labels)
         for k in np.flatnonzero(ok).tolist():
             if problems[k] is None and outcomes[k] is None:
-                outcomes[k] = Labelled(checks.labels, carried[k], tuple(nearest[k].tolist()),
+                outcomes[k] = Labelled(body.labels, carried[k], tuple(nearest[k].tolist()),
                                        rot[k], res[k], int(strays[k]))  # fmt: skip
     rest = [k for k, o in enumerate(outcomes) if o is None]
-    for k, o in zip(rest, _label_full([frames[k] for k in rest], checks, cfg), strict=True):
-        outcomes[k] = o
-    return _average(outcomes, checks, need)
+    if rest:
+        for k, o in zip(rest, _label_full([frames[k] for k in rest], body, cfg), strict=True):
+            outcomes[k] = o
+    return _average(outcomes, body, need)
 
 
-def _average(outcomes: Sequence[Labelled | MarkersInvalid | None], checks: _Checks,
+def _average(outcomes: Sequence[Labelled | MarkersInvalid | None], body: Body,
              need: int) -> Averaged:  # fmt: skip
     total = len(outcomes)
     failures = [RejectedFrame(k, o.reason) for k, o in enumerate(outcomes)
@@ -640,11 +630,11 @@ def _average(outcomes: Sequence[Labelled | MarkersInvalid | None], checks: _Chec
         )
     pts = np.stack([o.points for _, o in good])
     off = np.linalg.norm(pts - np.median(pts, axis=0), axis=-1).max(axis=-1)
-    agree = off <= checks.tol
+    agree = off <= body.tol
     if int(agree.sum()) < need:
         raise MarkersInvalid(
             f"labels disagree across frames: only {int(agree.sum())} of {total} frames agree "
-            f"within {checks.tol:.2f} mm (need {need}); the body moved or labels flipped"
+            f"within {body.tol:.2f} mm (need {need}); the body moved or labels flipped"
         )
     rejected = failures + [
         RejectedFrame(k, f"markers {off[j]:.2f} mm from the other frames'")
@@ -656,7 +646,7 @@ def _average(outcomes: Sequence[Labelled | MarkersInvalid | None], checks: _Chec
         if a:
             consumed[k] = o.indices
     return Averaged(
-        labels=checks.labels,
+        labels=body.labels,
         points=pts[agree].mean(axis=0),
         used=tuple(k for (k, _), a in zip(good, agree, strict=True) if a),
         frames_total=total,
@@ -668,49 +658,51 @@ def _average(outcomes: Sequence[Labelled | MarkersInvalid | None], checks: _Chec
 # --- what is left: a second copy of the body? -------------------------------------------
 
 
-def leftover_points(frames: Sequence[ArrayLike], body: Averaged) -> dict[int, FloatArray]:
-    """The points of each used frame (by frame index) that `body` did not consume.
+@dataclass(frozen=True, eq=False)
+class Leftovers:
+    """The points of a window's used frames that no known body consumed."""
 
-    Label the next known body among these (closed loop: the tool first, then the
-    casting); the indices that labelling reports refer to these arrays.
+    #: the window's frame index of each row
+    frames: tuple[int, ...]
+    #: (U, N, 3), NaN where there is no point left
+    points: FloatArray
+
+    def frame_points(self) -> list[FloatArray]:
+        """Each row's points: label the next known body among these (the tool first, then
+        the casting); what that labels indexes these arrays."""
+        return [p[~np.isnan(p[:, 0])] for p in self.points]
+
+
+def leftover_points(frames: Sequence[ArrayLike], body: Averaged) -> Leftovers:
+    """What is left of the frames `body` used once its points are taken out."""
+    used = [frames[k] for k in body.used]
+    stacked = _stacked(used)
+    if stacked is None:  # the body labelled these frames: they are well formed
+        raise MarkersInvalid("leftover_points: malformed frames")
+    cloud = stacked[0].copy()
+    rows = [r for r, k in enumerate(body.used) for _ in body.consumed[k]]
+    cols = [i for k in body.used for i in body.consumed[k]]
+    cloud[rows, cols] = np.nan
+    return Leftovers(body.used, cloud)
+
+
+def second_instance(leftovers: Leftovers, body: Body) -> str | None:
+    """Why the window is ambiguous: points left over that could be a second copy of `body`.
+
+    Two left-over points at one of the model's pairwise distances (within the
+    labelling tolerance), at the same place in at least two of the used frames (in
+    the one frame when only one is used), could be two markers of a second instance
+    of the body whose other markers are hidden: the body labelled may be the wrong
+    one. Random strays do not repeat from frame to frame; a casting does. With a work
+    area, points too far from it to belong to a body whose origin lies in it are
+    ignored. None when nothing left over could be one.
     """
-    out: dict[int, FloatArray] = {}
-    for k in body.used:
-        pts = np.asarray(frames[k], dtype=float).reshape(-1, 3)
-        keep = np.ones(len(pts), dtype=bool)
-        keep[list(body.consumed[k])] = False
-        out[k] = pts[keep]
-    return out
-
-
-def second_instance(
-    leftovers: dict[int, FloatArray],
-    model: MarkerModel,
-    cfg: SolverConfig,
-    tolerance_mm: float = 0.0,
-    area: Region | None = None,
-) -> str | None:
-    """Why the window is ambiguous: points left over that could be a second copy of `model`.
-
-    `leftovers` are the used frames' points that no known body consumed. Two of them
-    at one of the model's pairwise distances (within the labelling tolerance), at the
-    same place in at least two of those frames (in the one frame when only one is
-    used), could be two markers of a second instance of the body whose other markers
-    are hidden: the body labelled may be the wrong one. Random strays do not repeat
-    from frame to frame; a casting does. With a work area, points too far from it to
-    belong to a body whose origin lies in it are ignored. None when nothing left over
-    could be one.
-    """
-    checks = _Checks.of(model, cfg, tolerance_mm, area)
-    tol = checks.tol
-    dm = _distances(checks.model)[np.triu_indices(len(checks.labels), k=1)]
-    reach = float(np.linalg.norm(checks.model, axis=-1).max()) + tol
-    kept = [(k, p) for k, p in leftovers.items() if len(p) >= 2]
-    if not kept:
+    tol, area = body.tol, body.area
+    dm = _distances(body.model)[np.triu_indices(len(body.labels), k=1)]
+    reach = float(np.linalg.norm(body.model, axis=-1).max()) + tol
+    cloud = leftovers.points
+    if cloud.shape[1] < 2:
         return None
-    cloud = np.full((len(kept), max(len(p) for _, p in kept), 3), np.nan)
-    for row, (_, p) in enumerate(kept):
-        cloud[row, : len(p)] = p
     real = ~np.isnan(cloud[..., 0])
     if area is not None:
         real &= area.distance(np.nan_to_num(cloud)) <= reach
@@ -719,9 +711,9 @@ def second_instance(
     hit = np.triu(hit, k=1)
     if not hit.any():
         return None
-    found = [(kept[r][0], cloud[r, i], cloud[r, j], float(d[r, i, j]))
+    found = [(leftovers.frames[r], cloud[r, i], cloud[r, j], float(d[r, i, j]))
              for r, i, j in np.argwhere(hit).tolist()]  # fmt: skip
-    needed = min(2, len(leftovers))
+    needed = min(2, len(leftovers.frames))
     for k, a, b, dist in found:
         seen = {k}
         for k2, a2, b2, _ in found:

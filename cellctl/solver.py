@@ -30,6 +30,7 @@ from cellctl.config import CellConfig, Limits, MarkerModel, Recipe, SolverConfig
 from cellctl.faults import CalibrationInvalid, MarkersInvalid, OutOfLimits
 from cellctl.labelling import (
     Averaged,
+    Body,
     Labelled,
     Region,
     RejectedFrame,
@@ -153,25 +154,22 @@ class Measurement:
         return len(self.used)
 
 
-def _registered(avg: Averaged, model: MarkerModel, cfg: SolverConfig, tolerance_mm: float,
-                area: Region | None) -> Measurement:  # fmt: skip
+def _registered(avg: Averaged, body: Body, cfg: SolverConfig) -> Measurement:
     """Register a body's averaged markers; raises MarkersInvalid when they fail the checks.
 
     The markers are judged by their least-squares fit whatever the method (a check
     of the markers, not of the construction); the pose and residuals reported are
     those of `cfg.method`.
     """
-    rotation, translation, residuals, problem = fit_checked(
-        model, avg.points, cfg, tolerance_mm, area
-    )
+    rotation, translation, residuals, problem = fit_checked(avg.points, body)
     if problem is not None:
         raise MarkersInvalid(f"averaged markers: {problem}")
     pose = Transform(rotation, translation)
-    order = _role_order(model.labels, cfg.method)
+    labels = body.labels
+    order = _role_order(labels, cfg.method)
     if order is not None:
-        pose, in_roles = register(model.points()[order], avg.points[order], cfg.method)
+        pose, in_roles = register(body.model[order], avg.points[order], cfg.method)
         residuals[order] = in_roles
-    labels = model.labels
     return Measurement(
         pose=pose,
         labels=labels,
@@ -191,8 +189,8 @@ def measure(
     area: Region | None = None,
 ) -> Measurement:  # fmt: skip
     """Label one body in a window, average and register it; raises MarkersInvalid."""
-    avg = label_body(frames, model, cfg, tolerance_mm, area)
-    return _registered(avg, model, cfg, tolerance_mm, area)
+    body = Body.of(model, cfg, tolerance_mm, area)
+    return _registered(label_body(frames, body, cfg), body, cfg)
 
 
 # --- calibration ------------------------------------------------------------------
@@ -417,12 +415,12 @@ def solve_cycle(
     """
     calibration.check_matches(cfg)
     area = work_region(cfg, calibration)
-    model, tolerance = recipe.markers, recipe.tolerance
-    avg = label_body(frames, model, cfg.solver, tolerance, area)
-    ambiguous = second_instance(leftover_points(frames, avg), model, cfg.solver, tolerance, area)
+    body = Body.of(recipe.markers, cfg.solver, recipe.tolerance, area)
+    avg = label_body(frames, body, cfg.solver)
+    ambiguous = second_instance(leftover_points(frames, avg), body)
     if ambiguous is not None:
         raise MarkersInvalid(ambiguous)
-    m = _registered(avg, model, cfg.solver, tolerance, area)
+    m = _registered(avg, body, cfg.solver)
     cal = calibration.T_C_R0
     rotation, translation = motions_batch(cal.rotation, cal.translation, m.pose.rotation,
                                           m.pose.translation, tool_target(recipe, cfg.tool))
