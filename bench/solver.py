@@ -25,7 +25,9 @@ import time
 
 import numpy as np
 
-from cellctl.config import CellConfig
+from cellctl.config import CellConfig, example_config_path, load_config
+from cellctl.faults import CellFault
+from cellctl.labelling import FALSE_DROP_RATE
 from cellctl.registration import Method
 from cellctl.solver import (
     calibrate,
@@ -120,45 +122,105 @@ def accuracy_cell(rng: np.random.Generator, method: Method, sigma: float, k_rod:
 
 
 def frames_of(rng: np.random.Generator, pose: Transform, model: np.ndarray, k: int,
-              sigma: float) -> list[np.ndarray]:  # fmt: skip
-    """k shuffled frames of a body with one stray point each, as the mocap sends them."""
+              sigma: float, strays: int = 1) -> list[np.ndarray]:  # fmt: skip
+    """k shuffled frames of a body with `strays` stray points each, as the mocap sends them."""
     out = []
     for _ in range(k):
         pts = pose.apply(model) + rng.normal(0.0, sigma, model.shape)
-        cloud = np.vstack([pts, pose.translation + rng.uniform(-1500, 1500, (1, 3))])
+        cloud = np.vstack([pts, pose.translation + rng.uniform(-1500, 1500, (strays, 3))])
         out.append(cloud[rng.permutation(len(cloud))])
     return out
 
 
-def bench_cycle(rng: np.random.Generator, runs: int) -> None:
+def numpy_kabsch(frames: np.ndarray, model: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The peer: a plain numpy Kabsch of frames already labelled (K, M, 3), averaged."""
+    q = frames.mean(axis=0)
+    cp, cq = model.mean(axis=0), q.mean(axis=0)
+    u, _, vt = np.linalg.svd((model - cp).T @ (q - cq))
+    d = np.sign(np.linalg.det(vt.T @ u.T))
+    r = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
+    return r, cq - r @ cp
+
+
+def bench_cycle(rng: np.random.Generator, runs: int, strays: int = 5) -> None:
     cfg = cfg_for("kabsch")
     recipe = cfg.recipes[1]
+    model = recipe.markers.points()
     rod = cfg.calibration.rod.points()
     cal_frames = frames_of(rng, HOME, rod, 100, 0.4)
     cal = calibrate(cal_frames, cfg)
-    windows = []
+    windows, labelled = [], []
     for _ in range(20):
         r, o = valve_poses(rng, 1)
-        windows.append(frames_of(rng, Transform(r[0], o[0]), recipe.markers.points(), 10, 0.4))
-    for w in windows:  # warm up
+        pose = Transform(r[0], o[0])
+        windows.append(frames_of(rng, pose, model, 10, 0.4, strays))
+        labelled.append(pose.apply(model) + rng.normal(0.0, 0.4, (10, *model.shape)))
+    for w, lab in zip(windows, labelled, strict=True):  # warm up
         solve_cycle(w, recipe, cal, cfg)
-    times = []
-    for i in range(runs):
+        numpy_kabsch(lab, model)
+    times, peer = [], []
+    for i in range(runs):  # interleaved, so that both see the same load
         start = time.perf_counter()
         solve_cycle(windows[i % len(windows)], recipe, cal, cfg)
         times.append(time.perf_counter() - start)
+        start = time.perf_counter()
+        numpy_kabsch(labelled[i % len(labelled)], model)
+        peer.append(time.perf_counter() - start)
     cal_times = []
     for _ in range(max(5, runs // 20)):
         start = time.perf_counter()
         calibrate(cal_frames, cfg)
         cal_times.append(time.perf_counter() - start)
     q = statistics.quantiles(times, n=10)
-    print(f"per-cycle solve_cycle (K=10 frames, 3 markers + 1 stray, labelling + registration "
-          f"+ chain), {runs} runs:")  # fmt: skip
-    print(f"  median {statistics.median(times) * 1e6:7.0f} us   p10 {q[0] * 1e6:.0f} us   "
-          f"p90 {q[-1] * 1e6:.0f} us")  # fmt: skip
+    med, peer_med = statistics.median(times), statistics.median(peer)
+    print(f"per-cycle solve_cycle (K=10 frames, 3 markers + {strays} strays, unlabelled: "
+          f"labelling + checks + registration + chain + limits), {runs} runs:")  # fmt: skip
+    print(f"  median {med * 1e6:7.0f} us   p10 {q[0] * 1e6:.0f} us   p90 {q[-1] * 1e6:.0f} us")
+    print(f"  plain numpy Kabsch of the same frames, labelled (mean + SVD): median "
+          f"{peer_med * 1e6:.0f} us; ratio {med / peer_med:.1f}x (target <= 8x)")  # fmt: skip
     print(f"calibrate (K=100 frames, 4 markers + 1 stray): median "
           f"{statistics.median(cal_times) * 1e3:.1f} ms")  # fmt: skip
+
+
+def false_refusals(rng: np.random.Generator, trials: int) -> None:
+    """Clean windows of every reference recipe (examples/cell.toml), with and without
+    strays: how often are they refused? (target < 0.1 %)"""
+    cfg = load_config(example_config_path(), log_warnings=False)
+    cal = calibrate(frames_of(rng, HOME, cfg.calibration.rod.points(), 100, 0.4), cfg)
+    print(f"\nfalse refusals of clean windows (K={cfg.solver.measure_frames}, sigma "
+          f"{cfg.solver.marker_sigma}, casting area +/-150 mm, any yaw, tilt <= 5 deg), "
+          f"{trials} windows a cell:")  # fmt: skip
+    print(f"  {'recipe':8}" + "".join(f"{f'{n} strays':>14}" for n in (0, 1, 5)))
+    for recipe in cfg.recipes.values():
+        model = recipe.markers.points()
+        line = f"  {recipe.name:8}"
+        for strays in (0, 1, 5):
+            r, o = valve_poses(rng, trials)
+            refused = 0
+            for k in range(trials):
+                pose = Transform(r[k], o[k])
+                try:
+                    solve_cycle(frames_of(rng, pose, model, cfg.solver.measure_frames, 0.4,
+                                          strays), recipe, cal, cfg)  # fmt: skip
+                except CellFault:
+                    refused += 1
+            line += f"{100 * refused / trials:13.3f}%"
+        print(line)
+
+
+def calibration_drops(rng: np.random.Generator, trials: int) -> None:
+    """Calibrations (K=100, sigma 0.4) that drop at least one true frame, and frames dropped."""
+    cfg = cfg_for("kabsch", 0.4)
+    rod = cfg.calibration.rod.points()
+    dropped = frames = 0
+    for _ in range(trials):
+        c = calibrate(frames_of(rng, HOME, rod, 100, 0.4), cfg)
+        dropped += c.frames_used < 100
+        frames += 100 - c.frames_used
+    print(f"\ncalibration frames dropped (K=100, sigma 0.4, 1 stray, {trials} calibrations): "
+          f"{dropped} calibrations with a drop, {frames} of {100 * trials} frames "
+          f"({frames / (100 * trials):.1e} a frame; the chi-square bound is "
+          f"{FALSE_DROP_RATE:.0e})")  # fmt: skip
 
 
 def bench_batch(rng: np.random.Generator, size: int, repeats: int) -> None:
@@ -236,10 +298,12 @@ def main() -> None:
     args = parser.parse_args()
     rng = np.random.default_rng(args.seed)
     t0 = time.perf_counter()
-    bench_cycle(rng, 100 if args.quick else 1000)
+    bench_cycle(rng, 200 if args.quick else 2000)
     bench_batch(rng, 50_000 if args.quick else 200_000, 3 if args.quick else 7)
     p95 = bench_accuracy(rng, 2000 if args.quick else 20000)
     cross_check(rng, 50 if args.quick else 400, p95[2, 0.4])
+    false_refusals(rng, 100 if args.quick else 2000)
+    calibration_drops(rng, 20 if args.quick else 2000)
     print(f"\n(bench took {time.perf_counter() - t0:.0f} s)")
 
 

@@ -34,7 +34,7 @@ import functools
 import math
 from collections import Counter
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -46,6 +46,8 @@ from cellctl.registration import FloatArray, kabsch_batch, residuals_batch
 
 BoolArray = NDArray[np.bool_]
 IntArray = NDArray[np.intp]
+#: a Kabsch fit checked: R_C_body (3, 3), t_C_body (3,), residuals (M,), why refused or None
+Fit = tuple[FloatArray, FloatArray, FloatArray, str | None]
 
 #: Probability that the residual test drops a true frame (chi-square bound, per frame).
 FALSE_DROP_RATE = 1e-6
@@ -108,6 +110,21 @@ class Labelled:
 
 
 @dataclass(frozen=True, eq=False)
+class Leftovers:
+    """The points of a window's used frames that no known body consumed."""
+
+    #: the window's frame index of each row
+    frames: tuple[int, ...]
+    #: (U, N, 3), NaN where there is no point left
+    points: FloatArray
+
+    def frame_points(self) -> list[FloatArray]:
+        """Each row's points: label the next known body among these (the tool first, then
+        the casting); what that labels indexes these arrays."""
+        return [p[~np.isnan(p[:, 0])] for p in self.points]
+
+
+@dataclass(frozen=True, eq=False)
 class Averaged:
     """One body labelled over a window: its points averaged over the frames that agree."""
 
@@ -121,6 +138,10 @@ class Averaged:
     rejected: tuple[RejectedFrame, ...]
     #: per frame, the indices of the points labelled as this body (() when none)
     consumed: tuple[tuple[int, ...], ...]
+    #: the used frames' points this body did not consume
+    leftovers: Leftovers = field(default_factory=lambda: Leftovers((), np.zeros((0, 0, 3))))
+    #: the fit of `points` (R, t, residuals, problem) when the labelling made it already
+    fit: Fit | None = None
 
     @property
     def frames_used(self) -> int:
@@ -139,6 +160,10 @@ class Body:
     max_tilt_deg: float
     collinear_ratio: float
     area: Region | None
+
+    @property
+    def min_cos_tilt(self) -> float:
+        return math.cos(math.radians(self.max_tilt_deg))
 
     @classmethod
     def of(cls, model: MarkerModel, cfg: SolverConfig, tolerance_mm: float = 0.0,
@@ -304,8 +329,9 @@ def _tree(
 
 
 def _no_match_reason(
-    points: FloatArray, labels: tuple[str, ...], masks: list[list[list[int]]], cfg: SolverConfig
-) -> str:
+    points: FloatArray, labels: tuple[str, ...], masks: list[list[list[int]]],
+    collinear_ratio: float,
+) -> str:  # fmt: skip
     """Why no complete labelling exists: which markers are missing (and a degenerate cloud).
 
     Of a mirror pair (A/B, D/E) the missing one cannot be told by distances: either
@@ -321,12 +347,12 @@ def _no_match_reason(
             f"marker(s) {', '.join(missing)} not found among {len(points)} points "
             f"(matched {', '.join(found)} only)"
         )
-    if len(points) == len(labels) and spread_ratio(points) < cfg.collinear_ratio:
+    if len(points) == len(labels) and spread_ratio(points) < collinear_ratio:
         reason += f"; the {len(points)} points are near-collinear"
     return reason
 
 
-def _prepare(frame: ArrayLike, body: Body, dm: FloatArray, cfg: SolverConfig) -> _Frame:
+def _prepare(frame: ArrayLike, body: Body, dm: FloatArray) -> _Frame:
     """Validate one frame and run its interpretation tree."""
     try:
         pts = _as_points(frame)
@@ -342,7 +368,7 @@ def _prepare(frame: ArrayLike, body: Body, dm: FloatArray, cfg: SolverConfig) ->
         masks = _masks(d, dm, body.tol)
         candidates, _ = _tree(masks, len(pts), m)
         if not candidates:
-            raise MarkersInvalid(_no_match_reason(pts, labels, masks, cfg))
+            raise MarkersInvalid(_no_match_reason(pts, labels, masks, body.collinear_ratio))
     except MarkersInvalid as err:
         return _Frame(np.zeros((0, 3)), [], err)
     return _Frame(pts, candidates)
@@ -362,42 +388,40 @@ def _candidate_problems(body: Body, rotation: FloatArray, translation: FloatArra
                         residuals: FloatArray, ratio: FloatArray) -> list[str | None]:  # fmt: skip
     """Why each fit (batched over the first axis) is refused, None when it passes.
 
-    `ratio` is the labelled points' spread ratio s2/s1.
+    `ratio` is the labelled points' spread ratio s2/s1. NaN (an undetermined pose)
+    fails every comparison, so it is refused.
     """
     tol, labels = body.tol, body.labels
-    rms = np.sqrt(np.einsum("...m,...m->...", residuals, residuals) / residuals.shape[-1])
-    with np.errstate(invalid="ignore"):
-        tilt = np.degrees(np.arccos(np.clip(rotation[..., :, 2] @ body.up, -1.0, 1.0)))
-    worst = np.argmax(residuals, axis=-1)  # NaN only in a degenerate fit, reported as such
-    worst_res = np.take_along_axis(residuals, worst[..., None], axis=-1)[..., 0]
-    degenerate = ~(ratio >= body.collinear_ratio) | ~np.isfinite(rotation).all(axis=(-2, -1))
-    refused = (degenerate | ~(worst_res <= tol) | ~(rms <= body.rms_limit)
-               | ~(tilt <= body.max_tilt_deg))  # fmt: skip
-    outside = np.zeros(len(residuals), dtype=bool)
+    rms = np.sqrt((residuals * residuals).mean(axis=-1))
+    cos_tilt = rotation[..., :, 2] @ body.up
+    worst_res = residuals.max(axis=-1)
+    passed = ((ratio >= body.collinear_ratio) & (worst_res <= tol) & (rms <= body.rms_limit)
+              & (cos_tilt >= body.min_cos_tilt))  # fmt: skip
     if body.area is not None:
-        outside = ~body.area.contains(translation)
-        refused |= outside
+        passed &= body.area.contains(translation)
     out: list[str | None] = [None] * len(residuals)
-    for b in np.flatnonzero(refused).tolist():
-        if degenerate[b]:
+    if passed.all():
+        return out
+    for b in np.flatnonzero(~passed).tolist():
+        tilt = math.degrees(math.acos(max(-1.0, min(1.0, float(cos_tilt[b])))))
+        if not (ratio[b] >= body.collinear_ratio and np.isfinite(rotation[b]).all()):
             out[b] = (
                 f"the markers are near-collinear (spread ratio {ratio[b]:.3f} < "
                 f"{body.collinear_ratio})"
             )
         elif not worst_res[b] <= tol:
             out[b] = (
-                f"marker {labels[worst[b]]} is {worst_res[b]:.2f} mm off the model "
-                f"(tolerance {tol:.2f} mm)"
+                f"marker {labels[int(np.argmax(residuals[b]))]} is {worst_res[b]:.2f} mm off "
+                f"the model (tolerance {tol:.2f} mm)"
             )
         elif not rms[b] <= body.rms_limit:
             out[b] = f"RMS residual {rms[b]:.2f} mm exceeds {body.rms_limit:.2f} mm"
-        elif not tilt[b] <= body.max_tilt_deg:
+        elif not cos_tilt[b] >= body.min_cos_tilt:
             out[b] = (
-                f"body z is {tilt[b]:.1f} deg from up (solver.max_tilt_deg "
+                f"body z is {tilt:.1f} deg from up (solver.max_tilt_deg "
                 f"{body.max_tilt_deg}): upside down or mirror-labelled"
             )
         else:
-            assert outside[b]
             out[b] = "the body's origin is outside solver.work_area"
     return out
 
@@ -461,11 +485,10 @@ def _describe(labels: tuple[str, ...], idx: tuple[int, ...]) -> str:
     return "{" + ", ".join(f"{lab}=p{i}" for lab, i in zip(labels, idx, strict=True)) + "}"
 
 
-def _label_full(frames: Sequence[ArrayLike], body: Body,
-                cfg: SolverConfig) -> list[Labelled | MarkersInvalid]:  # fmt: skip
+def _label_full(frames: Sequence[ArrayLike], body: Body) -> list[Labelled | MarkersInvalid]:
     """The interpretation tree on each frame; every candidate of every frame in one fit."""
     dm = _distances(body.model)
-    work = [_prepare(f, body, dm, cfg) for f in frames]
+    work = [_prepare(f, body, dm) for f in frames]
     pool = np.concatenate([np.zeros((0, 3)), *(w.points for w in work)])
     offsets = np.cumsum([0, *(len(w.points) for w in work)])
     index = [
@@ -496,7 +519,7 @@ def label_frames(
     area: Region | None = None,
 ) -> list[Labelled | MarkersInvalid]:
     """Label each frame on its own (the full tree); a frame that fails yields its refusal."""
-    return _label_full(frames, Body.of(model, cfg, tolerance_mm, area), cfg)
+    return _label_full(frames, Body.of(model, cfg, tolerance_mm, area))
 
 
 def label_frame(
@@ -531,52 +554,47 @@ def _stacked(frames: Sequence[ArrayLike]) -> tuple[FloatArray, BoolArray] | None
     the per-frame path names what is wrong."""
     try:
         arr = np.asarray(frames, dtype=float)
-        if arr.ndim != 3:
-            raise ValueError
-    except ValueError:
-        try:
-            parts = [np.asarray(f, dtype=float) for f in frames]
-        except (TypeError, ValueError):
-            return None
-        if any(p.ndim != 2 or p.shape[1] != 3 for p in parts if p.size):
-            return None
-        arr = np.full((len(parts), max(len(p) for p in parts), 3), np.nan)
-        for k, p in enumerate(parts):
-            arr[k, : len(p)] = p.reshape(-1, 3)
+    except ValueError:  # frames of different sizes (or not numbers)
+        arr = np.zeros(0)
     except TypeError:
         return None
-    if arr.shape[-1] != 3 or arr.shape[1] > MAX_POINTS:
+    if arr.ndim == 3 and arr.shape[-1] == 3:
+        if arr.shape[1] > MAX_POINTS or not np.isfinite(arr.sum()):
+            return None  # the per-frame path names what is wrong
+        return arr, np.ones(arr.shape[:2], dtype=bool)
+    try:
+        parts = [np.asarray(f, dtype=float) for f in frames]
+    except (TypeError, ValueError):
         return None
+    if any(p.ndim != 2 or p.shape[1] != 3 or len(p) > MAX_POINTS for p in parts if p.size):
+        return None
+    arr = np.full((len(parts), max(len(p) for p in parts), 3), np.nan)
+    for k, p in enumerate(parts):
+        arr[k, : len(p)] = p.reshape(-1, 3)
     real = ~np.isnan(arr).all(axis=-1)
     if not np.isfinite(arr[real]).all():
         return None
     return arr, real
 
 
-def _carry(reference: FloatArray, cloud: FloatArray, real: BoolArray,
+def _carry(reference: FloatArray, cloud: FloatArray,
            body: Body) -> tuple[IntArray, BoolArray]:  # fmt: skip
     """Labels of a reference frame carried to every frame by nearest neighbour.
 
-    Returns per frame the point index of each marker (K, M) and whether the carry
-    holds (K,): each marker's nearest point within tol, all distinct, no ghost.
+    `cloud` is (K, N, 3), padded with inf. Returns per frame the point index of each
+    marker (K, M) and whether the carry holds (K,): each marker's nearest point is
+    within tol of the reference, and no other point is within 3 tol of it (a ghost
+    within 2 tol of the ball itself would be; the full labelling then decides).
     """
     diff = cloud[:, None, :, :] - reference[None, :, None, :]
-    dist = np.sqrt(np.einsum("kmnj,kmnj->kmn", diff, diff))
-    dist[~np.broadcast_to(real[:, None, :], dist.shape)] = np.inf
-    nearest = dist.argmin(axis=-1)
-    closest = np.take_along_axis(dist, nearest[..., None], axis=-1)[..., 0]
-    ordered = np.sort(nearest, axis=-1)
-    distinct = ~(ordered[:, 1:] == ordered[:, :-1]).any(axis=-1)
-    pair = _distances(cloud)
-    pair[~(real[:, :, None] & real[:, None, :])] = np.inf
-    n = cloud.shape[1]
-    pair[:, np.arange(n), np.arange(n)] = np.inf
-    no_ghost = ~(pair < GHOST_TOLERANCES * body.tol).any(axis=(-2, -1))
-    ok = (closest <= body.tol).all(axis=-1) & distinct & no_ghost
-    return nearest, ok
+    d2 = np.einsum("kmnj,kmnj->kmn", diff, diff)
+    nearest = d2.argmin(axis=-1)
+    within = d2.min(axis=-1) <= body.tol**2
+    crowded = (d2 < (3.0 * GHOST_TOLERANCES / 2.0 * body.tol) ** 2).sum(axis=-1) > 1
+    return nearest, (within & ~crowded).all(axis=-1)
 
 
-def label_body(frames: Sequence[ArrayLike], body: Body, cfg: SolverConfig) -> Averaged:
+def label_body(frames: Sequence[ArrayLike], body: Body) -> Averaged:
     """Label one known body in a window of frames and average the frames that agree.
 
     The first frame that labels fully is the reference; every frame takes its labels
@@ -585,36 +603,84 @@ def label_body(frames: Sequence[ArrayLike], body: Body, cfg: SolverConfig) -> Av
     markers lies within the labelling tolerance of the per-marker median over the
     labelled frames (a frame with flipped labels, or taken while the body moved,
     drops out). At least `min_good_frames(K)` frames must be used, else
-    MarkersInvalid. `Averaged.consumed` says which points of each frame are the body.
+    MarkersInvalid. `Averaged.consumed` says which points of each frame are the body,
+    `Averaged.leftovers` what is left.
     """
     total = len(frames)
     if total == 0:
         raise MarkersInvalid("no marker frames to measure")
-    need = min_good_frames(total)
-    outcomes: list[Labelled | MarkersInvalid | None] = [None] * total
     stacked = _stacked(frames)
-    reference = None
-    for k in range(total if stacked is not None else 0):
-        first = _label_full([frames[k]], body, cfg)[0]
-        outcomes[k] = first
-        if isinstance(first, Labelled):
-            reference = first
-            break
-    if stacked is not None and reference is not None:
-        cloud, real = stacked
-        nearest, ok = _carry(reference.points, cloud, real, body)
-        carried = np.take_along_axis(cloud, nearest[..., None], axis=1)
-        rot, _, res, problems = _fit(body, carried)
-        strays = real.sum(axis=-1) - len(body.labels)
-        for k in np.flatnonzero(ok).tolist():
-            if problems[k] is None and outcomes[k] is None:
-                outcomes[k] = Labelled(body.labels, carried[k], tuple(nearest[k].tolist()),
-                                       rot[k], res[k], int(strays[k]))  # fmt: skip
+    outcomes: list[Labelled | MarkersInvalid | None] = [None] * total
+    fit: Fit | None = None
+    included: tuple[int, ...] = ()
+    if stacked is not None:
+        fit, included = _carry_from_first(frames, stacked, body, outcomes)
+    if fit is None and stacked is not None:  # the first frames need the full tree
+        outcomes = [None] * total
+        for k in range(total):
+            first = _label_full([frames[k]], body)[0]
+            outcomes[k] = first
+            if isinstance(first, Labelled):
+                _carry_labels(first, stacked, body, outcomes)
+                break
     rest = [k for k, o in enumerate(outcomes) if o is None]
     if rest:
-        for k, o in zip(rest, _label_full([frames[k] for k in rest], body, cfg), strict=True):
+        for k, o in zip(rest, _label_full([frames[k] for k in rest], body), strict=True):
             outcomes[k] = o
-    return _average(outcomes, body, need)
+    avg = _average(outcomes, body, min_good_frames(total))
+    if avg.used != included:
+        fit = None  # the mean fitted is not of the frames used
+    return replace(avg, leftovers=_leftovers(frames, stacked, avg), fit=fit)
+
+
+def _carried(reference: FloatArray, stacked: tuple[FloatArray, BoolArray],
+             body: Body) -> tuple[IntArray, BoolArray, FloatArray, IntArray]:  # fmt: skip
+    """Carry: point index per marker (K, M), whether it holds (K,), the points (K, M, 3)
+    and the strays per frame (K,)."""
+    cloud, real = stacked
+    far = np.where(real[..., None], cloud, np.inf)  # padding never matches
+    nearest, ok = _carry(reference, far, body)
+    carried = far[np.arange(len(far))[:, None], nearest]
+    return nearest, ok, carried, real.sum(axis=-1) - len(body.labels)
+
+
+def _carry_labels(reference: Labelled, stacked: tuple[FloatArray, BoolArray], body: Body,
+                  outcomes: list[Labelled | MarkersInvalid | None]) -> None:  # fmt: skip
+    """Fill the outcomes of the frames the reference's labels carry to and that pass."""
+    nearest, ok, carried, strays = _carried(reference.points, stacked, body)
+    rot, _, res, problems = _fit(body, carried)
+    for k in np.flatnonzero(ok).tolist():
+        if problems[k] is None and outcomes[k] is None:
+            outcomes[k] = Labelled(body.labels, carried[k], tuple(nearest[k].tolist()),
+                                   rot[k], res[k], int(strays[k]))  # fmt: skip
+
+
+def _carry_from_first(frames: Sequence[ArrayLike], stacked: tuple[FloatArray, BoolArray],
+                      body: Body, outcomes: list[Labelled | MarkersInvalid | None]
+                      ) -> tuple[Fit | None, tuple[int, ...]]:  # fmt: skip
+    """The common case in one batched fit: frame 0 has exactly one candidate labelling;
+    carry it to every frame and fit the carried frames and their mean together.
+
+    Returns the fit of the mean and the frames in it (valid when those are the frames
+    used), or None when frame 0 does not settle it that simply (the general path).
+    """
+    dm = _distances(body.model)
+    first = _prepare(frames[0], body, dm)
+    if first.error is not None or len(first.candidates) != 1:
+        return None, ()
+    reference = first.points[list(first.candidates[0])]
+    nearest, ok, carried, strays = _carried(reference, stacked, body)
+    if not ok[0]:
+        return None, ()
+    mean = carried[ok].mean(axis=0)
+    rot, trans, res, problems = _fit(body, np.concatenate([carried, mean[None]]))
+    if problems[0] is not None:
+        return None, ()
+    for k in np.flatnonzero(ok).tolist():
+        if problems[k] is None:
+            outcomes[k] = Labelled(body.labels, carried[k], tuple(nearest[k].tolist()),
+                                   rot[k], res[k], int(strays[k]))  # fmt: skip
+    return (rot[-1], trans[-1], res[-1], problems[-1]), tuple(np.flatnonzero(ok).tolist())
 
 
 def _average(outcomes: Sequence[Labelled | MarkersInvalid | None], body: Body,
@@ -629,7 +695,10 @@ def _average(outcomes: Sequence[Labelled | MarkersInvalid | None], body: Body,
             + _summary(failures)
         )
     pts = np.stack([o.points for _, o in good])
-    off = np.linalg.norm(pts - np.median(pts, axis=0), axis=-1).max(axis=-1)
+    ordered = np.sort(pts, axis=0)  # the median, without np.median's overhead
+    half = len(pts) // 2
+    median = 0.5 * (ordered[half] + ordered[(len(pts) - 1) // 2])
+    off = np.sqrt(((pts - median) ** 2).sum(axis=-1)).max(axis=-1)
     agree = off <= body.tol
     if int(agree.sum()) < need:
         raise MarkersInvalid(
@@ -658,32 +727,21 @@ def _average(outcomes: Sequence[Labelled | MarkersInvalid | None], body: Body,
 # --- what is left: a second copy of the body? -------------------------------------------
 
 
-@dataclass(frozen=True, eq=False)
-class Leftovers:
-    """The points of a window's used frames that no known body consumed."""
-
-    #: the window's frame index of each row
-    frames: tuple[int, ...]
-    #: (U, N, 3), NaN where there is no point left
-    points: FloatArray
-
-    def frame_points(self) -> list[FloatArray]:
-        """Each row's points: label the next known body among these (the tool first, then
-        the casting); what that labels indexes these arrays."""
-        return [p[~np.isnan(p[:, 0])] for p in self.points]
-
-
-def leftover_points(frames: Sequence[ArrayLike], body: Averaged) -> Leftovers:
-    """What is left of the frames `body` used once its points are taken out."""
-    used = [frames[k] for k in body.used]
-    stacked = _stacked(used)
-    if stacked is None:  # the body labelled these frames: they are well formed
-        raise MarkersInvalid("leftover_points: malformed frames")
-    cloud = stacked[0].copy()
-    rows = [r for r, k in enumerate(body.used) for _ in body.consumed[k]]
-    cols = [i for k in body.used for i in body.consumed[k]]
+def _leftovers(frames: Sequence[ArrayLike], stacked: tuple[FloatArray, BoolArray] | None,
+               avg: Averaged) -> Leftovers:  # fmt: skip
+    """What is left of the frames `avg` used once its points are taken out."""
+    used = list(avg.used)
+    if stacked is not None:
+        cloud = stacked[0][used]  # a copy (NaN padding)
+    else:  # frames of different forms: the used ones are valid (N, 3) point lists
+        parts = [np.asarray(frames[k], dtype=float).reshape(-1, 3) for k in used]
+        cloud = np.full((len(parts), max(len(p) for p in parts), 3), np.nan)
+        for row, p in enumerate(parts):
+            cloud[row, : len(p)] = p
+    rows = [r for r, k in enumerate(used) for _ in avg.consumed[k]]
+    cols = [i for k in used for i in avg.consumed[k]]
     cloud[rows, cols] = np.nan
-    return Leftovers(body.used, cloud)
+    return Leftovers(avg.used, cloud)
 
 
 def second_instance(leftovers: Leftovers, body: Body) -> str | None:
@@ -703,16 +761,17 @@ def second_instance(leftovers: Leftovers, body: Body) -> str | None:
     cloud = leftovers.points
     if cloud.shape[1] < 2:
         return None
-    real = ~np.isnan(cloud[..., 0])
-    if area is not None:
-        real &= area.distance(np.nan_to_num(cloud)) <= reach
-    d = _distances(cloud)
-    hit = (np.abs(d[..., None] - dm) <= tol).any(axis=-1) & real[:, :, None] & real[:, None, :]
-    hit = np.triu(hit, k=1)
+    if area is not None:  # too far from the area to be part of a body inside it
+        far = ~(area.distance(cloud) <= reach)
+        cloud = np.where(far[..., None], np.nan, cloud)
+    i, j = np.triu_indices(cloud.shape[1], k=1)
+    diff = cloud[:, i] - cloud[:, j]
+    d = np.sqrt((diff * diff).sum(axis=-1))  # (U, pairs); NaN for missing points: no match
+    hit = (np.abs(d[..., None] - dm) <= tol).any(axis=-1)
     if not hit.any():
         return None
-    found = [(leftovers.frames[r], cloud[r, i], cloud[r, j], float(d[r, i, j]))
-             for r, i, j in np.argwhere(hit).tolist()]  # fmt: skip
+    found = [(leftovers.frames[r], cloud[r, i[p]], cloud[r, j[p]], float(d[r, p]))
+             for r, p in np.argwhere(hit).tolist()]  # fmt: skip
     needed = min(2, len(leftovers.frames))
     for k, a, b, dist in found:
         seen = {k}

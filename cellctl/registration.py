@@ -62,22 +62,26 @@ def kabsch_batch(
     q = np.asarray(measured, dtype=float)
     cp = p.mean(axis=-2)
     cq = q.mean(axis=-2)
-    h = np.einsum("...mi,...mj->...ij", p - cp[..., None, :], q - cq[..., None, :])
-    finite = np.isfinite(h).all(axis=(-2, -1))
-    if not finite.all():
+    h = np.matmul(np.swapaxes(p - cp[..., None, :], -1, -2), q - cq[..., None, :])
+    if not np.isfinite(h.sum()):  # rare: find the rows that are not finite
+        finite = np.isfinite(h).all(axis=(-2, -1))
         h = np.where(finite[..., None, None], h, 0.0)
+    else:
+        finite = None
     u, s, vt = np.linalg.svd(h)
     v = np.swapaxes(vt, -1, -2)
     ut = np.swapaxes(u, -1, -2)
     # Reflection fix: flip the least singular direction when det(V U^T) = -1.
-    d = np.sign(np.linalg.det(v @ ut))
-    v[..., :, 2] *= np.where(d == 0, 1.0, d)[..., None]
+    d = np.linalg.det(v @ ut)
+    v[..., :, 2] *= np.where(d < 0, -1.0, 1.0)[..., None]
     r = v @ ut
     # Rank < 2 (collinear or coincident points): the rotation is not determined.
-    ok = finite & (s[..., 1] > _DEGENERATE * np.maximum(s[..., 0], 1e-300))
+    ok = s[..., 1] > _DEGENERATE * np.maximum(s[..., 0], 1e-300)
+    if finite is not None:
+        ok &= finite
     if not ok.all():
         r = np.where(ok[..., None, None], r, np.nan)
-    t = cq - np.einsum("...ij,...j->...i", r, cp)
+    t = cq - np.matmul(r, cp[..., None])[..., 0]
     return r, t, s
 
 
@@ -117,8 +121,8 @@ def residuals_batch(
     """|R m + t - q| per marker, shape (..., M)."""
     p = np.asarray(model, dtype=float)
     q = np.asarray(measured, dtype=float)
-    fitted = np.einsum("...ij,...mj->...mi", rotation, p) + translation[..., None, :]
-    return np.asarray(np.linalg.norm(fitted - q, axis=-1))
+    diff = np.matmul(p, np.swapaxes(rotation, -1, -2)) + translation[..., None, :] - q
+    return np.asarray(np.sqrt((diff * diff).sum(axis=-1)))
 
 
 def register_batch(

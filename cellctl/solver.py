@@ -14,6 +14,7 @@ many already-labelled cycles at once for replay.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import math
@@ -37,7 +38,6 @@ from cellctl.labelling import (
     fit_checked,
     label_body,
     label_frame,
-    leftover_points,
     second_instance,
 )
 from cellctl.registration import FloatArray, Method, register, register_batch
@@ -91,18 +91,22 @@ def _role_order(labels: tuple[str, ...], method: Method) -> list[int] | None:
 def model_hash(cfg: CellConfig) -> str:
     """sha256 of the rod model and solver method: a calibration names what it was fit with."""
     rod = cfg.calibration.rod.markers
-    doc = {"method": cfg.solver.method, "markers": [[k, *v] for k, v in rod.items()]}
+    return _model_hash(cfg.solver.method, tuple((k, *v) for k, v in rod.items()))
+
+
+@functools.lru_cache(maxsize=64)
+def _model_hash(method: str, markers: tuple[tuple[Any, ...], ...]) -> str:
+    doc = {"method": method, "markers": [list(m) for m in markers]}
     return hashlib.sha256(json.dumps(doc, separators=(",", ":")).encode()).hexdigest()
 
 
 def tool_target(recipe: Recipe, tool: ToolConfig) -> Transform:
     """T_VR*: where the tool origin must be in the valve frame, `T_VP* T_RP^-1`."""
-    t_vp = Transform(
-        rot_z(math.radians(recipe.yaw_deg)),
-        np.array([recipe.offset_x, recipe.offset_y, recipe.height]),
-    )
-    t_rp = Transform.from_translation(0.0, 0.0, -(recipe.plate_thickness + tool.flange_thickness))
-    return t_vp @ t_rp.inverse()
+    # T_VP* = [Rz(yaw), (ox, oy, H)] and T_RP^-1 = [I, (0, 0, hp + hf)]; Rz keeps z, so
+    # the product is [Rz(yaw), (ox, oy, H + hp + hf)] (a test pins it to the composition)
+    lift = recipe.height + recipe.plate_thickness + tool.flange_thickness
+    return Transform(rot_z(math.radians(recipe.yaw_deg)),
+                     np.array([recipe.offset_x, recipe.offset_y, lift]))  # fmt: skip
 
 
 def check_limits(motion: Transform, limits: Limits) -> None:
@@ -161,7 +165,8 @@ def _registered(avg: Averaged, body: Body, cfg: SolverConfig) -> Measurement:
     of the markers, not of the construction); the pose and residuals reported are
     those of `cfg.method`.
     """
-    rotation, translation, residuals, problem = fit_checked(avg.points, body)
+    rotation, translation, residuals, problem = avg.fit or fit_checked(avg.points, body)
+    residuals = residuals.copy()
     if problem is not None:
         raise MarkersInvalid(f"averaged markers: {problem}")
     pose = Transform(rotation, translation)
@@ -190,7 +195,7 @@ def measure(
 ) -> Measurement:  # fmt: skip
     """Label one body in a window, average and register it; raises MarkersInvalid."""
     body = Body.of(model, cfg, tolerance_mm, area)
-    return _registered(label_body(frames, body, cfg), body, cfg)
+    return _registered(label_body(frames, body), body, cfg)
 
 
 # --- calibration ------------------------------------------------------------------
@@ -416,8 +421,8 @@ def solve_cycle(
     calibration.check_matches(cfg)
     area = work_region(cfg, calibration)
     body = Body.of(recipe.markers, cfg.solver, recipe.tolerance, area)
-    avg = label_body(frames, body, cfg.solver)
-    ambiguous = second_instance(leftover_points(frames, avg), body)
+    avg = label_body(frames, body)
+    ambiguous = second_instance(avg.leftovers, body)
     if ambiguous is not None:
         raise MarkersInvalid(ambiguous)
     m = _registered(avg, body, cfg.solver)

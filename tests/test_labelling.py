@@ -268,7 +268,7 @@ def test_average_keeps_the_majority_and_reports_the_rest() -> None:
     frames[3] = frames[3][:3]  # a dropout
     moved = Transform.from_translation(0, 0, 40) @ pose  # body moved during the window
     frames[7] = observe(rng, moved, ROD, 0.4)[0]
-    avg = label_body(frames, Body.of(ROD, CFG), CFG)
+    avg = label_body(frames, Body.of(ROD, CFG))
     assert avg.frames_used == 8 and avg.frames_total == 10
     assert [r.frame for r in avg.rejected] == [3, 7]
     assert avg.used == (0, 1, 2, 4, 5, 6, 8, 9)
@@ -284,11 +284,11 @@ def test_average_needs_a_majority_of_frames() -> None:
     pose = upright_pose(rng)
     good = [observe(rng, pose, VALVE, 0.2)[0] for _ in range(10)]
     bad = [g[:2] for g in good]
-    assert label_body(good[:5] + bad[:5], Body.of(VALVE, CFG), CFG).frames_used == 5
+    assert label_body(good[:5] + bad[:5], Body.of(VALVE, CFG)).frames_used == 5
     with pytest.raises(MarkersInvalid, match=r"only 4 of 10 frames could be labelled \(need 5\)"):
-        label_body(good[:4] + bad[:6], Body.of(VALVE, CFG), CFG)
+        label_body(good[:4] + bad[:6], Body.of(VALVE, CFG))
     with pytest.raises(MarkersInvalid, match="no marker frames"):
-        label_body([], Body.of(VALVE, CFG), CFG)
+        label_body([], Body.of(VALVE, CFG))
 
 
 def test_frames_that_disagree_by_more_than_half_are_refused() -> None:
@@ -298,4 +298,4 @@ def test_frames_that_disagree_by_more_than_half_are_refused() -> None:
     frames = [observe(rng, p, VALVE, 0.2)[0] for p in [a] * 5 + [b] * 5]
     frames += [observe(rng, Transform.from_translation(0, 60, 0) @ a, VALVE)[0]]
     with pytest.raises(MarkersInvalid, match="labels disagree across frames"):
-        label_body(frames, Body.of(VALVE, CFG), CFG)
+        label_body(frames, Body.of(VALVE, CFG))
