@@ -161,6 +161,11 @@ class Body:
     collinear_ratio: float
     area: Region | None
 
+    #: the model's distinct pairwise distances (P,), upper triangle order
+    pair_distances: FloatArray
+    #: the largest distance of a marker from the model origin (mm)
+    radius: float
+
     @property
     def min_cos_tilt(self) -> float:
         return math.cos(math.radians(self.max_tilt_deg))
@@ -171,10 +176,25 @@ class Body:
         """`tolerance_mm`: the casting tolerance (0 for the rod); `area`: where the body's
         origin must lie (None: anywhere)."""
         up = np.asarray(cfg.up_axis, dtype=float)
-        labels = model.labels
-        return cls(labels, model.points(), cfg.labelling_tolerance(tolerance_mm),
+        labels, pts = model.labels, model.points()
+        i, j = _pairs(len(labels))
+        return cls(labels, pts, cfg.labelling_tolerance(tolerance_mm),
                    rms_limit(len(labels), cfg.marker_sigma, tolerance_mm), up / np.linalg.norm(up),
-                   cfg.max_tilt_deg, cfg.collinear_ratio, area)  # fmt: skip
+                   cfg.max_tilt_deg, cfg.collinear_ratio, area,
+                   np.sqrt(((pts[i] - pts[j]) ** 2).sum(axis=-1)),
+                   float(np.sqrt((pts * pts).sum(axis=-1)).max()))  # fmt: skip
+
+
+@functools.cache
+def _pairs(n: int) -> tuple[IntArray, IntArray]:
+    """Index pairs i < j of n points (np.triu_indices, remembered)."""
+    i, j = np.triu_indices(n, k=1)
+    return i, j
+
+
+def _mean(points: FloatArray) -> FloatArray:
+    """Mean over the first axis (one reduction; np.mean's wrapper costs more here)."""
+    return np.asarray(points.sum(axis=0) * (1.0 / len(points)))
 
 
 # --- the chi-square bound of the residual -------------------------------------------
@@ -256,9 +276,9 @@ def _distances(points: FloatArray) -> FloatArray:
 def _ghost_problem(d: FloatArray, tol: float) -> str | None:
     """Two points closer than GHOST_TOLERANCES tol: either could pass for the same ball."""
     radius = GHOST_TOLERANCES * tol
-    close = np.triu(d < radius, k=1)
-    if not close.any():
+    if np.count_nonzero(d < radius) <= len(d):  # only the diagonal
         return None
+    close = np.triu(d < radius, k=1)
     i, j = (int(v) for v in np.argwhere(close)[0])
     return (
         f"points {i} and {j} are {d[i, j]:.2f} mm apart, within {GHOST_TOLERANCES:g}x the "
@@ -392,7 +412,7 @@ def _candidate_problems(body: Body, rotation: FloatArray, translation: FloatArra
     fails every comparison, so it is refused.
     """
     tol, labels = body.tol, body.labels
-    rms = np.sqrt((residuals * residuals).mean(axis=-1))
+    rms = np.sqrt((residuals * residuals).sum(axis=-1) * (1.0 / residuals.shape[-1]))
     cos_tilt = rotation[..., :, 2] @ body.up
     worst_res = residuals.max(axis=-1)
     passed = ((ratio >= body.collinear_ratio) & (worst_res <= tol) & (rms <= body.rms_limit)
@@ -446,7 +466,8 @@ def _decide(
     if not alive:
         rms = np.nan_to_num(np.mean(res**2, axis=-1), nan=np.inf)
         raise MarkersInvalid(f"no labelling passes the checks: {problems[int(np.argmin(rms))]}")
-    order = sorted(alive, key=lambda i: float(np.mean(res[i] ** 2)))
+    sq = (res * res).sum(axis=-1).tolist()
+    order = sorted(alive, key=lambda i: sq[i])
     chosen = order[0]
     if len(order) > 1:
         _check_one_pose(frame, body, order, poses)
@@ -658,29 +679,45 @@ def _carry_labels(reference: Labelled, stacked: tuple[FloatArray, BoolArray], bo
 def _carry_from_first(frames: Sequence[ArrayLike], stacked: tuple[FloatArray, BoolArray],
                       body: Body, outcomes: list[Labelled | MarkersInvalid | None]
                       ) -> tuple[Fit | None, tuple[int, ...]]:  # fmt: skip
-    """The common case in one batched fit: frame 0 has exactly one candidate labelling;
-    carry it to every frame and fit the carried frames and their mean together.
+    """The common case in one batched fit: frame 0's candidate labellings are orderings of
+    one set of points (a mirror layout gives two); carry that set to every frame and fit,
+    for each ordering, the carried frames and their mean together. Frame 0's rows decide
+    the ordering exactly as its full labelling would.
 
-    Returns the fit of the mean and the frames in it (valid when those are the frames
-    used), or None when frame 0 does not settle it that simply (the general path).
+    Returns the fit of the chosen mean and the frames in it (valid when those are the
+    frames used), or None when frame 0 does not settle it that simply (the general path).
     """
-    dm = _distances(body.model)
-    first = _prepare(frames[0], body, dm)
-    if first.error is not None or len(first.candidates) != 1:
+    first = _prepare(frames[0], body, _distances(body.model))
+    if first.error is not None or not first.candidates:
         return None, ()
-    reference = first.points[list(first.candidates[0])]
-    nearest, ok, carried, strays = _carried(reference, stacked, body)
+    base = first.candidates[0]
+    try:  # each candidate as a reordering of the first one's points
+        perms = [[base.index(i) for i in c] for c in first.candidates]
+    except ValueError:  # a candidate with other points (a stray): the general path
+        return None, ()
+    nearest, ok, carried, strays = _carried(first.points[list(base)], stacked, body)
     if not ok[0]:
         return None, ()
-    mean = carried[ok].mean(axis=0)
-    rot, trans, res, problems = _fit(body, np.concatenate([carried, mean[None]]))
-    if problems[0] is not None:
+    total = len(carried)
+    mean = _mean(carried[ok])
+    block = np.concatenate([carried, mean[None]])  # (K + 1, M, 3)
+    rows = np.concatenate([block[:, perm] for perm in perms])
+    rot, trans, res, problems = _fit(body, rows)
+    starts = [c * (total + 1) for c in range(len(perms))]
+    try:
+        reference = _decide(first, body, (rot[starts], trans[starts], res[starts]),
+                            [problems[i] for i in starts])  # fmt: skip
+    except MarkersInvalid:
         return None, ()
+    chosen = first.candidates.index(reference.indices)
+    at = starts[chosen]
+    order = nearest[:, perms[chosen]]
     for k in np.flatnonzero(ok).tolist():
-        if problems[k] is None:
-            outcomes[k] = Labelled(body.labels, carried[k], tuple(nearest[k].tolist()),
-                                   rot[k], res[k], int(strays[k]))  # fmt: skip
-    return (rot[-1], trans[-1], res[-1], problems[-1]), tuple(np.flatnonzero(ok).tolist())
+        if problems[at + k] is None:
+            outcomes[k] = Labelled(body.labels, rows[at + k], tuple(order[k].tolist()),
+                                   rot[at + k], res[at + k], int(strays[k]))  # fmt: skip
+    end = at + total
+    return (rot[end], trans[end], res[end], problems[end]), tuple(np.flatnonzero(ok).tolist())
 
 
 def _average(outcomes: Sequence[Labelled | MarkersInvalid | None], body: Body,
@@ -716,7 +753,7 @@ def _average(outcomes: Sequence[Labelled | MarkersInvalid | None], body: Body,
             consumed[k] = o.indices
     return Averaged(
         labels=body.labels,
-        points=pts[agree].mean(axis=0),
+        points=_mean(pts[agree]),
         used=tuple(k for (k, _), a in zip(good, agree, strict=True) if a),
         frames_total=total,
         rejected=tuple(sorted(rejected, key=lambda r: r.frame)),
@@ -756,15 +793,15 @@ def second_instance(leftovers: Leftovers, body: Body) -> str | None:
     ignored. None when nothing left over could be one.
     """
     tol, area = body.tol, body.area
-    dm = _distances(body.model)[np.triu_indices(len(body.labels), k=1)]
-    reach = float(np.linalg.norm(body.model, axis=-1).max()) + tol
+    dm = body.pair_distances
+    reach = body.radius + tol
     cloud = leftovers.points
     if cloud.shape[1] < 2:
         return None
     if area is not None:  # too far from the area to be part of a body inside it
         far = ~(area.distance(cloud) <= reach)
         cloud = np.where(far[..., None], np.nan, cloud)
-    i, j = np.triu_indices(cloud.shape[1], k=1)
+    i, j = _pairs(cloud.shape[1])
     diff = cloud[:, i] - cloud[:, j]
     d = np.sqrt((diff * diff).sum(axis=-1))  # (U, pairs); NaN for missing points: no match
     hit = (np.abs(d[..., None] - dm) <= tol).any(axis=-1)

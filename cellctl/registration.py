@@ -60,8 +60,8 @@ def kabsch_batch(
     """
     p = np.asarray(model, dtype=float)
     q = np.asarray(measured, dtype=float)
-    cp = p.mean(axis=-2)
-    cq = q.mean(axis=-2)
+    cp = p.sum(axis=-2) * (1.0 / p.shape[-2])
+    cq = q.sum(axis=-2) * (1.0 / q.shape[-2])
     h = np.matmul(np.swapaxes(p - cp[..., None, :], -1, -2), q - cq[..., None, :])
     if not np.isfinite(h.sum()):  # rare: find the rows that are not finite
         finite = np.isfinite(h).all(axis=(-2, -1))
