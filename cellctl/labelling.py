@@ -35,6 +35,7 @@ import math
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
+from typing import overload
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -395,55 +396,59 @@ def _prepare(frame: ArrayLike, body: Body, dm: FloatArray) -> _Frame:
 
 
 def _fit(body: Body, measured: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray,
-                                                           list[str | None]]:  # fmt: skip
+                                                   _Problems]:  # fmt: skip
     """Kabsch fits of labelled sets (B, M, 3) and why each is refused (None: passes)."""
     rot, trans, spread = kabsch_batch(body.model, measured)
     res = residuals_batch(body.model, measured, rot, trans)
     with np.errstate(invalid="ignore", divide="ignore"):
         ratio = np.sqrt(spread[:, 1] / spread[:, 0])  # NaN counts as degenerate
-    return rot, trans, res, _candidate_problems(body, rot, trans, res, ratio)
+    return rot, trans, res, _Problems(body, rot, trans, res, ratio)
 
 
-def _candidate_problems(body: Body, rotation: FloatArray, translation: FloatArray,
-                        residuals: FloatArray, ratio: FloatArray) -> list[str | None]:  # fmt: skip
-    """Why each fit (batched over the first axis) is refused, None when it passes.
+class _Problems(Sequence[str | None]):
+    """Why each fit of a batch is refused (None: it passes), worded only when asked."""
 
-    `ratio` is the labelled points' spread ratio s2/s1. NaN (an undetermined pose)
-    fails every comparison, so it is refused.
-    """
-    tol, labels = body.tol, body.labels
-    rms = np.sqrt((residuals * residuals).sum(axis=-1) * (1.0 / residuals.shape[-1]))
-    cos_tilt = rotation[..., :, 2] @ body.up
-    worst_res = residuals.max(axis=-1)
-    passed = ((ratio >= body.collinear_ratio) & (worst_res <= tol) & (rms <= body.rms_limit)
-              & (cos_tilt >= body.min_cos_tilt))  # fmt: skip
-    if body.area is not None:
-        passed &= body.area.contains(translation)
-    out: list[str | None] = [None] * len(residuals)
-    if passed.all():
-        return out
-    for b in np.flatnonzero(~passed).tolist():
-        tilt = math.degrees(math.acos(max(-1.0, min(1.0, float(cos_tilt[b])))))
-        if not (ratio[b] >= body.collinear_ratio and np.isfinite(rotation[b]).all()):
-            out[b] = (
-                f"the markers are near-collinear (spread ratio {ratio[b]:.3f} < "
-                f"{body.collinear_ratio})"
-            )
-        elif not worst_res[b] <= tol:
-            out[b] = (
-                f"marker {labels[int(np.argmax(residuals[b]))]} is {worst_res[b]:.2f} mm off "
-                f"the model (tolerance {tol:.2f} mm)"
-            )
-        elif not rms[b] <= body.rms_limit:
-            out[b] = f"RMS residual {rms[b]:.2f} mm exceeds {body.rms_limit:.2f} mm"
-        elif not cos_tilt[b] >= body.min_cos_tilt:
-            out[b] = (
-                f"body z is {tilt:.1f} deg from up (solver.max_tilt_deg "
-                f"{body.max_tilt_deg}): upside down or mirror-labelled"
-            )
-        else:
-            out[b] = "the body's origin is outside solver.work_area"
-    return out
+    def __init__(self, body: Body, rotation: FloatArray, translation: FloatArray,
+                 residuals: FloatArray, ratio: FloatArray) -> None:  # fmt: skip
+        self.body, self.rotation, self.residuals, self.ratio = body, rotation, residuals, ratio
+        self.rms = np.sqrt((residuals * residuals).sum(axis=-1) * (1.0 / residuals.shape[-1]))
+        self.cos_tilt = rotation[..., :, 2] @ body.up
+        self.worst = residuals.max(axis=-1)
+        # NaN (an undetermined pose) fails every comparison, so it is refused
+        passed = (ratio >= body.collinear_ratio) & (self.worst <= body.tol)
+        passed &= (self.rms <= body.rms_limit) & (self.cos_tilt >= body.min_cos_tilt)
+        if body.area is not None:
+            passed &= body.area.contains(translation)
+        self.passed: BoolArray = passed
+
+    def __len__(self) -> int:
+        return len(self.passed)
+
+    @overload
+    def __getitem__(self, b: int) -> str | None: ...
+    @overload
+    def __getitem__(self, b: slice) -> list[str | None]: ...
+    def __getitem__(self, b: int | slice) -> str | list[str | None] | None:
+        if isinstance(b, slice):
+            return [self[i] for i in range(*b.indices(len(self)))]
+        return None if self.passed[b] else self._reason(b)
+
+    def _reason(self, b: int) -> str:
+        body = self.body
+        if not (self.ratio[b] >= body.collinear_ratio and np.isfinite(self.rotation[b]).all()):
+            return (f"the markers are near-collinear (spread ratio {self.ratio[b]:.3f} < "
+                    f"{body.collinear_ratio})")  # fmt: skip
+        if not self.worst[b] <= body.tol:
+            label = body.labels[int(np.argmax(self.residuals[b]))]
+            return (f"marker {label} is {self.worst[b]:.2f} mm off the model "
+                    f"(tolerance {body.tol:.2f} mm)")  # fmt: skip
+        if not self.rms[b] <= body.rms_limit:
+            return f"RMS residual {self.rms[b]:.2f} mm exceeds {body.rms_limit:.2f} mm"
+        if not self.cos_tilt[b] >= body.min_cos_tilt:
+            tilt = math.degrees(math.acos(max(-1.0, min(1.0, float(self.cos_tilt[b])))))
+            return (f"body z is {tilt:.1f} deg from up (solver.max_tilt_deg "
+                    f"{body.max_tilt_deg}): upside down or mirror-labelled")  # fmt: skip
+        return "the body's origin is outside solver.work_area"
 
 
 def fit_checked(points: ArrayLike, body: Body) -> tuple[FloatArray, FloatArray, FloatArray,
@@ -458,7 +463,7 @@ def _decide(
     frame: _Frame,
     body: Body,
     poses: tuple[FloatArray, FloatArray, FloatArray],
-    problems: list[str | None],
+    problems: Sequence[str | None],
 ) -> Labelled:
     """Pick the one surviving candidate of a frame, or say why there is none or several."""
     rot, _, res = poses
@@ -671,7 +676,7 @@ def _carry_labels(reference: Labelled, stacked: tuple[FloatArray, BoolArray], bo
     nearest, ok, carried, strays = _carried(reference.points, stacked, body)
     rot, _, res, problems = _fit(body, carried)
     for k in np.flatnonzero(ok).tolist():
-        if problems[k] is None and outcomes[k] is None:
+        if problems.passed[k] and outcomes[k] is None:
             outcomes[k] = Labelled(body.labels, carried[k], tuple(nearest[k].tolist()),
                                    rot[k], res[k], int(strays[k]))  # fmt: skip
 
@@ -713,7 +718,7 @@ def _carry_from_first(frames: Sequence[ArrayLike], stacked: tuple[FloatArray, Bo
     at = starts[chosen]
     order = nearest[:, perms[chosen]]
     for k in np.flatnonzero(ok).tolist():
-        if problems[at + k] is None:
+        if problems.passed[at + k]:
             outcomes[k] = Labelled(body.labels, rows[at + k], tuple(order[k].tolist()),
                                    rot[at + k], res[at + k], int(strays[k]))  # fmt: skip
     end = at + total
