@@ -172,12 +172,14 @@ def bench_cycle(rng: np.random.Generator, runs: int, strays: int = 5) -> None:
         calibrate(cal_frames, cfg)
         cal_times.append(time.perf_counter() - start)
     q = statistics.quantiles(times, n=10)
+    qp = statistics.quantiles(peer, n=10)
     med, peer_med = statistics.median(times), statistics.median(peer)
     print(f"per-cycle solve_cycle (K=10 frames, 3 markers + {strays} strays, unlabelled: "
           f"labelling + checks + registration + chain + limits), {runs} runs:")  # fmt: skip
     print(f"  median {med * 1e6:7.0f} us   p10 {q[0] * 1e6:.0f} us   p90 {q[-1] * 1e6:.0f} us")
     print(f"  plain numpy Kabsch of the same frames, labelled (mean + SVD): median "
-          f"{peer_med * 1e6:.0f} us; ratio {med / peer_med:.1f}x (target <= 8x)")  # fmt: skip
+          f"{peer_med * 1e6:.0f} us (p10 {qp[0] * 1e6:.0f} us); ratio {med / peer_med:.1f}x "
+          f"of the medians, {q[0] / qp[0]:.1f}x of the p10s (target <= 8x)")  # fmt: skip
     print(f"calibrate (K=100 frames, 4 markers + 1 stray): median "
           f"{statistics.median(cal_times) * 1e3:.1f} ms")  # fmt: skip
 

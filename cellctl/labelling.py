@@ -620,6 +620,32 @@ def _carry(reference: FloatArray, cloud: FloatArray,
     return nearest, (within & ~crowded).all(axis=-1)
 
 
+@dataclass
+class _Window:
+    """Per frame of a window: the labelled points and their indices, or why not."""
+
+    points: FloatArray  #: (K, M, 3)
+    indices: IntArray  #: (K, M)
+    labelled: BoolArray  #: (K,)
+    failures: dict[int, str]
+
+    @classmethod
+    def empty(cls, total: int, m: int) -> _Window:
+        return cls(np.zeros((total, m, 3)), np.zeros((total, m), dtype=np.intp),
+                   np.zeros(total, dtype=bool), {})  # fmt: skip
+
+    def open(self) -> list[int]:
+        """Frames neither labelled nor refused yet."""
+        return [k for k in np.flatnonzero(~self.labelled).tolist() if k not in self.failures]
+
+    def put(self, k: int, outcome: Labelled | MarkersInvalid) -> None:
+        if isinstance(outcome, MarkersInvalid):
+            self.failures[k] = outcome.reason
+        else:
+            self.points[k], self.indices[k] = outcome.points, outcome.indices
+            self.labelled[k] = True
+
+
 def label_body(frames: Sequence[ArrayLike], body: Body) -> Averaged:
     """Label one known body in a window of frames and average the frames that agree.
 
@@ -636,54 +662,50 @@ def label_body(frames: Sequence[ArrayLike], body: Body) -> Averaged:
     if total == 0:
         raise MarkersInvalid("no marker frames to measure")
     stacked = _stacked(frames)
-    outcomes: list[Labelled | MarkersInvalid | None] = [None] * total
+    window = _Window.empty(total, len(body.labels))
     fit: Fit | None = None
     included: tuple[int, ...] = ()
     if stacked is not None:
-        fit, included = _carry_from_first(frames, stacked, body, outcomes)
-    if fit is None and stacked is not None:  # the first frames need the full tree
-        outcomes = [None] * total
-        for k in range(total):
-            first = _label_full([frames[k]], body)[0]
-            outcomes[k] = first
-            if isinstance(first, Labelled):
-                _carry_labels(first, stacked, body, outcomes)
-                break
-    rest = [k for k, o in enumerate(outcomes) if o is None]
+        fit, included = _carry_from_first(frames, stacked, body, window)
+        if fit is None:  # the first frames need the full tree
+            window = _Window.empty(total, len(body.labels))
+            for k in range(total):
+                first = _label_full([frames[k]], body)[0]
+                window.put(k, first)
+                if isinstance(first, Labelled):
+                    _carry_labels(first.points, stacked, body, window)
+                    break
+    rest = window.open()
     if rest:
         for k, o in zip(rest, _label_full([frames[k] for k in rest], body), strict=True):
-            outcomes[k] = o
-    avg = _average(outcomes, body, min_good_frames(total))
+            window.put(k, o)
+    avg = _average(window, body, min_good_frames(total))
     if avg.used != included:
         fit = None  # the mean fitted is not of the frames used
     return replace(avg, leftovers=_leftovers(frames, stacked, avg), fit=fit)
 
 
 def _carried(reference: FloatArray, stacked: tuple[FloatArray, BoolArray],
-             body: Body) -> tuple[IntArray, BoolArray, FloatArray, IntArray]:  # fmt: skip
-    """Carry: point index per marker (K, M), whether it holds (K,), the points (K, M, 3)
-    and the strays per frame (K,)."""
+             body: Body) -> tuple[IntArray, BoolArray, FloatArray]:  # fmt: skip
+    """Carry: point index per marker (K, M), whether it holds (K,), the points (K, M, 3)."""
     cloud, real = stacked
     far = np.where(real[..., None], cloud, np.inf)  # padding never matches
     nearest, ok = _carry(reference, far, body)
-    carried = far[np.arange(len(far))[:, None], nearest]
-    return nearest, ok, carried, real.sum(axis=-1) - len(body.labels)
+    return nearest, ok, far[np.arange(len(far))[:, None], nearest]
 
 
-def _carry_labels(reference: Labelled, stacked: tuple[FloatArray, BoolArray], body: Body,
-                  outcomes: list[Labelled | MarkersInvalid | None]) -> None:  # fmt: skip
-    """Fill the outcomes of the frames the reference's labels carry to and that pass."""
-    nearest, ok, carried, strays = _carried(reference.points, stacked, body)
-    rot, _, res, problems = _fit(body, carried)
-    for k in np.flatnonzero(ok).tolist():
-        if problems.passed[k] and outcomes[k] is None:
-            outcomes[k] = Labelled(body.labels, carried[k], tuple(nearest[k].tolist()),
-                                   rot[k], res[k], int(strays[k]))  # fmt: skip
+def _carry_labels(reference: FloatArray, stacked: tuple[FloatArray, BoolArray], body: Body,
+                  window: _Window) -> None:  # fmt: skip
+    """Label the open frames the reference's labels carry to and that pass."""
+    nearest, ok, carried = _carried(reference, stacked, body)
+    passed = ok & _fit(body, carried)[3].passed & ~window.labelled
+    passed[list(window.failures)] = False
+    window.points[passed], window.indices[passed] = carried[passed], nearest[passed]
+    window.labelled |= passed
 
 
 def _carry_from_first(frames: Sequence[ArrayLike], stacked: tuple[FloatArray, BoolArray],
-                      body: Body, outcomes: list[Labelled | MarkersInvalid | None]
-                      ) -> tuple[Fit | None, tuple[int, ...]]:  # fmt: skip
+                      body: Body, window: _Window) -> tuple[Fit | None, tuple[int, ...]]:
     """The common case in one batched fit: frame 0's candidate labellings are orderings of
     one set of points (a mirror layout gives two); carry that set to every frame and fit,
     for each ordering, the carried frames and their mean together. Frame 0's rows decide
@@ -700,12 +722,11 @@ def _carry_from_first(frames: Sequence[ArrayLike], stacked: tuple[FloatArray, Bo
         perms = [[base.index(i) for i in c] for c in first.candidates]
     except ValueError:  # a candidate with other points (a stray): the general path
         return None, ()
-    nearest, ok, carried, strays = _carried(first.points[list(base)], stacked, body)
+    nearest, ok, carried = _carried(first.points[list(base)], stacked, body)
     if not ok[0]:
         return None, ()
     total = len(carried)
-    mean = _mean(carried[ok])
-    block = np.concatenate([carried, mean[None]])  # (K + 1, M, 3)
+    block = np.concatenate([carried, _mean(carried[ok])[None]])  # (K + 1, M, 3)
     rows = np.concatenate([block[:, perm] for perm in perms])
     rot, trans, res, problems = _fit(body, rows)
     starts = [c * (total + 1) for c in range(len(perms))]
@@ -714,32 +735,28 @@ def _carry_from_first(frames: Sequence[ArrayLike], stacked: tuple[FloatArray, Bo
                             [problems[i] for i in starts])  # fmt: skip
     except MarkersInvalid:
         return None, ()
-    chosen = first.candidates.index(reference.indices)
-    at = starts[chosen]
-    order = nearest[:, perms[chosen]]
-    for k in np.flatnonzero(ok).tolist():
-        if problems.passed[at + k]:
-            outcomes[k] = Labelled(body.labels, rows[at + k], tuple(order[k].tolist()),
-                                   rot[at + k], res[at + k], int(strays[k]))  # fmt: skip
+    at = starts[first.candidates.index(reference.indices)]
+    chosen = slice(at, at + total)
+    passed = ok & problems.passed[chosen]
+    window.points[passed] = rows[chosen][passed]
+    window.indices[passed] = nearest[:, perms[at // (total + 1)]][passed]
+    window.labelled |= passed
     end = at + total
     return (rot[end], trans[end], res[end], problems[end]), tuple(np.flatnonzero(ok).tolist())
 
 
-def _average(outcomes: Sequence[Labelled | MarkersInvalid | None], body: Body,
-             need: int) -> Averaged:  # fmt: skip
-    total = len(outcomes)
-    failures = [RejectedFrame(k, o.reason) for k, o in enumerate(outcomes)
-                if isinstance(o, MarkersInvalid)]  # fmt: skip
-    good = [(k, o) for k, o in enumerate(outcomes) if isinstance(o, Labelled)]
+def _average(window: _Window, body: Body, need: int) -> Averaged:
+    total = len(window.labelled)
+    failures = [RejectedFrame(k, r) for k, r in sorted(window.failures.items())]
+    good = np.flatnonzero(window.labelled)
     if len(good) < need:
         raise MarkersInvalid(
             f"only {len(good)} of {total} frames could be labelled (need {need}): "
             + _summary(failures)
         )
-    pts = np.stack([o.points for _, o in good])
+    pts = window.points[good]
     ordered = np.sort(pts, axis=0)  # the median, without np.median's overhead
-    half = len(pts) // 2
-    median = 0.5 * (ordered[half] + ordered[(len(pts) - 1) // 2])
+    median = 0.5 * (ordered[len(pts) // 2] + ordered[(len(pts) - 1) // 2])
     off = np.sqrt(((pts - median) ** 2).sum(axis=-1)).max(axis=-1)
     agree = off <= body.tol
     if int(agree.sum()) < need:
@@ -747,21 +764,22 @@ def _average(outcomes: Sequence[Labelled | MarkersInvalid | None], body: Body,
             f"labels disagree across frames: only {int(agree.sum())} of {total} frames agree "
             f"within {body.tol:.2f} mm (need {need}); the body moved or labels flipped"
         )
-    rejected = failures + [
-        RejectedFrame(k, f"markers {off[j]:.2f} mm from the other frames'")
-        for j, (k, _) in enumerate(good)
-        if not agree[j]
-    ]
+    used = good[agree].tolist()
+    rejected = failures
+    if len(used) < len(good):
+        rejected = sorted(failures + [
+            RejectedFrame(k, f"markers {o:.2f} mm from the other frames'")
+            for k, o, a in zip(good.tolist(), off.tolist(), agree.tolist(), strict=True) if not a
+        ], key=lambda r: r.frame)  # fmt: skip
     consumed: list[tuple[int, ...]] = [()] * total
-    for (k, o), a in zip(good, agree, strict=True):
-        if a:
-            consumed[k] = o.indices
+    for k, idx in zip(used, window.indices[used].tolist(), strict=True):
+        consumed[k] = tuple(idx)
     return Averaged(
         labels=body.labels,
         points=_mean(pts[agree]),
-        used=tuple(k for (k, _), a in zip(good, agree, strict=True) if a),
+        used=tuple(used),
         frames_total=total,
-        rejected=tuple(sorted(rejected, key=lambda r: r.frame)),
+        rejected=tuple(rejected),
         consumed=tuple(consumed),
     )
 
