@@ -34,7 +34,7 @@ from pydantic import (
     model_validator,
 )
 
-from cellctl.layout import layout_symmetries, relabelling_text, spread_ratio
+from cellctl.layout import spread_ratio, symmetry_warning
 from cellctl.recipes_csv import CSV_COLUMNS as CSV_COLUMNS
 from cellctl.recipes_csv import csv_column, read_recipes_csv
 
@@ -676,23 +676,15 @@ def example_config_path() -> Path:
 
 
 def layout_warnings(config: CellConfig) -> list[str]:
-    """Marker layouts whose labels distances alone cannot tell apart (SOLVER_NOTES.md).
-
-    Such a layout still solves, but only through the up prior: a body tilted past
-    `solver.max_tilt_deg` would be refused, and a wrong `solver.up_axis` flips it.
-    """
+    """Marker layouts whose labels distances alone cannot tell apart (SOLVER_NOTES.md),
+    each saying what the cell will do with such a body (`layout.symmetry_warning`)."""
     warnings = []
     for where, model in config.marker_models():
-        extra = 0.0
+        extra, noun = 0.0, "rod"
         if where != "calibration.rod":
             extra = next(r.tolerance for r in config.recipes.values() if r.markers is model)
-        tol = config.solver.labelling_tolerance(extra)
-        symmetries = layout_symmetries(model, tol)
-        if symmetries:
-            swaps = "; ".join(relabelling_text(s) for s in symmetries)
-            warnings.append(
-                f"{where}: marker layout is ambiguous by distances alone ({swaps} keeps every "
-                f"distance within {tol:.1f} mm); labels rest on the up prior solver.up_axis, "
-                "a scalene layout or a fourth marker removes the ambiguity"
-            )
+            noun = "casting"
+        warning = symmetry_warning(where, noun, model, config.solver.labelling_tolerance(extra))
+        if warning is not None:
+            warnings.append(warning)
     return warnings

@@ -80,3 +80,45 @@ def relabelling_text(mapping: dict[str, str]) -> str:
         done.update(cycle)
         parts.append("<->".join(cycle) if len(cycle) == 2 else "->".join([*cycle, start]))
     return ", ".join(parts)
+
+
+def turns_over(model: MarkerLayout, mapping: dict[str, str]) -> bool:
+    """Does the rigid motion realising a relabelling turn the body over (flip its up side)?
+
+    The up side is the normal of a planar layout, else the model's z axis. A half turn
+    about an axis in the marker plane turns it over; a turn about the normal does not.
+    """
+    labels = model.labels
+    pts = model.points()
+    perm = [labels.index(mapping.get(k, k)) for k in labels]
+    p, q = pts - pts.mean(axis=0), pts[perm] - pts[perm].mean(axis=0)
+    u, _, vt = np.linalg.svd(p.T @ q)
+    d = np.sign(np.linalg.det(vt.T @ u.T))
+    rot = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
+    normal = np.linalg.svd(p)[2][-1]
+    if np.max(np.abs(p @ normal)) > 1e-6 * max(1.0, float(np.abs(p).max())):
+        normal = np.array([0.0, 0.0, 1.0])
+    return bool(normal @ rot @ normal < 0.0)
+
+
+def symmetry_warning(where: str, noun: str, model: MarkerLayout, tol_mm: float) -> str | None:
+    """What the cell does with a body of a symmetric layout (config warning), or None."""
+    symmetries = layout_symmetries(model, tol_mm)
+    if not symmetries:
+        return None
+    swaps = "; ".join(relabelling_text(s) for s in symmetries)
+    text = (f"{where}: marker layout is ambiguous by distances alone ({swaps} keeps every "
+            f"distance within {tol_mm:.1f} mm).")  # fmt: skip
+    if any(turns_over(model, s) for s in symmetries):
+        text += (
+            f" A {noun} lying upside down cannot be told from one right way up by geometry: "
+            f"the up prior (solver.up_axis) takes the swapped labels, the cell solves it as a "
+            f"right-way-up {noun} turned a half turn about an axis through its origin in the "
+            "marker plane, and moves there with no fault (a work area cannot catch it: the "
+            "origin is the same)."
+        )
+    if any(not turns_over(model, s) for s in symmetries):
+        text += (" A turn about the marker plane's normal keeps the layout too: every window "
+                 "is refused as ambiguous (MARKERS_INVALID).")  # fmt: skip
+    return text + (" A scalene layout, or a fourth marker off the marker plane, removes it "
+                   "(an upside-down body is then refused as MARKERS_INVALID).")  # fmt: skip
