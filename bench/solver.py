@@ -158,14 +158,16 @@ def bench_cycle(rng: np.random.Generator, runs: int, strays: int = 5) -> None:
     for w, lab in zip(windows, labelled, strict=True):  # warm up
         solve_cycle(w, recipe, cal, cfg)
         numpy_kabsch(lab, model)
-    times, peer = [], []
+    times, peer, cpu, cpu_peer = [], [], [], []
     for i in range(runs):  # interleaved, so that both see the same load
-        start = time.perf_counter()
+        start, c0 = time.perf_counter(), time.thread_time()
         solve_cycle(windows[i % len(windows)], recipe, cal, cfg)
         times.append(time.perf_counter() - start)
-        start = time.perf_counter()
+        cpu.append(time.thread_time() - c0)
+        start, c0 = time.perf_counter(), time.thread_time()
         numpy_kabsch(labelled[i % len(labelled)], model)
         peer.append(time.perf_counter() - start)
+        cpu_peer.append(time.thread_time() - c0)
     cal_times = []
     for _ in range(max(5, runs // 20)):
         start = time.perf_counter()
@@ -180,6 +182,10 @@ def bench_cycle(rng: np.random.Generator, runs: int, strays: int = 5) -> None:
     print(f"  plain numpy Kabsch of the same frames, labelled (mean + SVD): median "
           f"{peer_med * 1e6:.0f} us (p10 {qp[0] * 1e6:.0f} us); ratio {med / peer_med:.1f}x "
           f"of the medians, {q[0] / qp[0]:.1f}x of the p10s (target <= 8x)")  # fmt: skip
+    # CPU time of this thread: what the code costs, without the time other jobs took the core
+    cpu_med, cpu_peer_med = statistics.median(cpu), statistics.median(cpu_peer)
+    print(f"  thread CPU time, medians: solve_cycle {cpu_med * 1e6:.0f} us, numpy Kabsch "
+          f"{cpu_peer_med * 1e6:.0f} us; ratio {cpu_med / cpu_peer_med:.1f}x")  # fmt: skip
     print(f"calibrate (K=100 frames, 4 markers + 1 stray): median "
           f"{statistics.median(cal_times) * 1e3:.1f} ms")  # fmt: skip
 

@@ -176,14 +176,17 @@ class Body:
            area: Region | None = None) -> Body:  # fmt: skip
         """`tolerance_mm`: the casting tolerance (0 for the rod); `area`: where the body's
         origin must lie (None: anywhere)."""
-        up = np.asarray(cfg.up_axis, dtype=float)
-        labels, pts = model.labels, model.points()
-        i, j = _pairs(len(labels))
-        return cls(labels, pts, cfg.labelling_tolerance(tolerance_mm),
-                   rms_limit(len(labels), cfg.marker_sigma, tolerance_mm), up / np.linalg.norm(up),
-                   cfg.max_tilt_deg, cfg.collinear_ratio, area,
-                   np.sqrt(((pts[i] - pts[j]) ** 2).sum(axis=-1)),
-                   float(np.sqrt((pts * pts).sum(axis=-1)).max()))  # fmt: skip
+        # a few markers: plain floats are cheaper than numpy's call overhead here
+        coords = list(model.markers.values())
+        n = len(coords)
+        pairs = [math.dist(coords[i], coords[j]) for i in range(n) for j in range(i + 1, n)]
+        norm = math.hypot(*cfg.up_axis)
+        return cls(model.labels, np.array(coords, dtype=float),
+                   cfg.labelling_tolerance(tolerance_mm),
+                   rms_limit(n, cfg.marker_sigma, tolerance_mm),
+                   np.array([v / norm for v in cfg.up_axis]), cfg.max_tilt_deg,
+                   cfg.collinear_ratio, area, np.array(pairs),
+                   max(math.hypot(*c) for c in coords))  # fmt: skip
 
 
 @functools.cache
