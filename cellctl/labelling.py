@@ -167,6 +167,11 @@ class Body:
     #: the largest distance of a marker from the model origin (mm)
     radius: float
 
+    @functools.cached_property
+    def distances(self) -> FloatArray:
+        """The model's pairwise distances (M, M)."""
+        return _distances(self.model)
+
     @property
     def min_cos_tilt(self) -> float:
         return math.cos(math.radians(self.max_tilt_deg))
@@ -516,7 +521,7 @@ def _describe(labels: tuple[str, ...], idx: tuple[int, ...]) -> str:
 
 def _label_full(frames: Sequence[ArrayLike], body: Body) -> list[Labelled | MarkersInvalid]:
     """The interpretation tree on each frame; every candidate of every frame in one fit."""
-    dm = _distances(body.model)
+    dm = body.distances
     work = [_prepare(f, body, dm) for f in frames]
     pool = np.concatenate([np.zeros((0, 3)), *(w.points for w in work)])
     offsets = np.cumsum([0, *(len(w.points) for w in work)])
@@ -717,7 +722,7 @@ def _carry_from_first(frames: Sequence[ArrayLike], stacked: tuple[FloatArray, Bo
     Returns the fit of the chosen mean and the frames in it (valid when those are the
     frames used), or None when frame 0 does not settle it that simply (the general path).
     """
-    first = _prepare(frames[0], body, _distances(body.model))
+    first = _prepare(frames[0], body, body.distances)
     if first.error is not None or not first.candidates:
         return None, ()
     base = first.candidates[0]
