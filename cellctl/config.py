@@ -34,7 +34,7 @@ from pydantic import (
     model_validator,
 )
 
-from cellctl.layout import spread_ratio, symmetry_warning
+from cellctl.layout import min_distance, spread_ratio, symmetry_warning
 from cellctl.recipes_csv import CSV_COLUMNS as CSV_COLUMNS
 from cellctl.recipes_csv import csv_column, read_recipes_csv
 
@@ -390,6 +390,14 @@ class CellConfig(_Model):
         ]
         for where, model in self.marker_models():
             ratio = spread_ratio(model.points())
+            extra = next((r.tolerance for r in self.recipes.values() if r.markers is model), 0.0)
+            ghost = 2.0 * self.solver.labelling_tolerance(extra)
+            closest = min_distance(model.points())
+            if closest <= ghost:
+                problems.append(
+                    f"{where}: two markers are {closest:.1f} mm apart, within twice the labelling "
+                    f"tolerance ({ghost:.1f} mm): every frame would be refused as a ghost"
+                )
             if ratio < self.solver.collinear_ratio:
                 problems.append(
                     f"{where}: markers are nearly collinear (spread ratio {ratio:.3f} < "

@@ -28,6 +28,13 @@ def spread_ratio(points: np.ndarray) -> float:
     return float(s[1] / s[0]) if s[0] > 0 else 0.0
 
 
+def min_distance(points: np.ndarray) -> float:
+    """The smallest distance between two of the points (inf for fewer than two)."""
+    d = np.linalg.norm(points[:, None, :] - points[None, :, :], axis=-1)
+    d[np.diag_indices(len(points))] = np.inf
+    return float(d.min()) if len(points) else float("inf")
+
+
 def layout_symmetries(model: MarkerLayout, tol_mm: float) -> list[dict[str, str]]:
     """Relabellings (label -> label, identity excluded) that some rigid motion realises.
 

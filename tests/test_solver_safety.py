@@ -316,3 +316,10 @@ def test_an_accepted_solution_is_always_the_target(
         return
     dt, dr = sol.T_C_V.distance_to(target)
     assert dt < 2.0 and dr < 0.5, (dt, dr)
+
+
+def test_a_model_with_markers_inside_the_ghost_radius_is_a_config_error() -> None:
+    close = {"A": (-150.0, 0.0, 0.0), "B": (150.0, 0.0, 0.0), "C": (0.0, 150.0, 0.0),
+             "D": (0.0, 158.0, 0.0)}  # fmt: skip
+    with pytest.raises(ValueError, match=r"two markers are 8.0 mm apart, within twice"):
+        make_cfg(close)
