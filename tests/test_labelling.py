@@ -299,3 +299,26 @@ def test_frames_that_disagree_by_more_than_half_are_refused() -> None:
     frames += [observe(rng, Transform.from_translation(0, 60, 0) @ a, VALVE)[0]]
     with pytest.raises(MarkersInvalid, match="labels disagree across frames"):
         label_body(frames, Body.of(VALVE, CFG))
+
+
+@EXAMPLES
+@given(seed=seeds, strays=st.integers(0, 6), model=st.sampled_from([VALVE, ROD, SCALENE]),
+       bad_first=st.booleans())  # fmt: skip
+def test_carried_labels_are_those_of_the_full_tree(
+    seed: int, strays: int, model: MarkerModel, bad_first: bool
+) -> None:
+    """Carrying the first frame's labels gives what labelling every frame fully gives."""
+    rng = np.random.default_rng(seed)
+    pose = upright_pose(rng)
+    frames = [observe(rng, pose, model, 0.4, strays=strays)[0] for _ in range(10)]
+    if bad_first:
+        frames[0] = frames[0][:2]  # the reference is then the next frame
+    full = {k: o for k, o in enumerate(label_frames(frames, model, CFG))
+            if not isinstance(o, MarkersInvalid)}  # fmt: skip
+    avg = label_body(frames, Body.of(model, CFG))
+    assert set(full) <= set(avg.used) and (0 in avg.used) is not bad_first
+    for k, o in full.items():  # (a stray can make a frame ambiguous on its own: not carried)
+        assert avg.consumed[k] == o.indices
+    if set(full) == set(avg.used):
+        np.testing.assert_allclose(avg.points, np.mean([o.points for o in full.values()], axis=0),
+                                   atol=1e-9)  # fmt: skip
