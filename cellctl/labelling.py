@@ -712,42 +712,56 @@ def _carry_labels(reference: FloatArray, stacked: tuple[FloatArray, BoolArray], 
     window.labelled |= passed
 
 
+def _up_score(points: FloatArray, candidate: tuple[int, ...], body: Body) -> float:
+    """How far up the body's z would point with this labelling, from its first three
+    markers' normal (a cheap guess to put the likely winner first; the fit decides)."""
+    q0, q1, q2 = (points[i].tolist() for i in candidate[:3])
+    m0, m1, m2 = (body.model[i].tolist() for i in range(3))
+    a, b = [q1[k] - q0[k] for k in range(3)], [q2[k] - q0[k] for k in range(3)]
+    c, d = [m1[k] - m0[k] for k in range(3)], [m2[k] - m0[k] for k in range(3)]
+    n = (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+    model_z = c[0] * d[1] - c[1] * d[0]  # the model normal's z component
+    up = body.up.tolist()
+    return math.copysign(1.0, model_z) * (n[0] * up[0] + n[1] * up[1] + n[2] * up[2])
+
+
 def _carry_from_first(frames: Sequence[ArrayLike], stacked: tuple[FloatArray, BoolArray],
                       body: Body, window: _Window) -> tuple[Fit | None, tuple[int, ...]]:
-    """The common case in one batched fit: frame 0's candidate labellings are orderings of
-    one set of points (a mirror layout gives two); carry that set to every frame and fit,
-    for each ordering, the carried frames and their mean together. Frame 0's rows decide
-    the ordering exactly as its full labelling would.
+    """The common case in one batched fit: the labelling of frame 0 most likely to win
+    (`_up_score`) is carried to every frame; the carried frames, their mean and frame
+    0's other candidate labellings are fitted together, and frame 0's rows decide
+    exactly as its full labelling would.
 
-    Returns the fit of the chosen mean and the frames in it (valid when those are the
-    frames used), or None when frame 0 does not settle it that simply (the general path).
+    Returns the fit of the mean and the frames in it (valid when those are the frames
+    used), or None when frame 0 does not settle it that simply (the general path).
     """
     first = _prepare(frames[0], body, body.distances)
     if first.error is not None or not first.candidates:
         return None, ()
-    base = first.candidates[0]
-    try:  # each candidate as a reordering of the first one's points
-        perms = [[base.index(i) for i in c] for c in first.candidates]
-    except ValueError:  # a candidate with other points (a stray): the general path
-        return None, ()
+    candidates = sorted(first.candidates, key=lambda c: -_up_score(first.points, c, body))
+    base, others = candidates[0], candidates[1:]
     nearest, ok, carried = _carried(first.points[list(base)], stacked, body)
     if not ok[0]:
         return None, ()
     total = len(carried)
-    block = np.concatenate([carried, _mean(carried[ok])[None]])  # (K + 1, M, 3)
-    rows = np.concatenate([block[:, perm] for perm in perms])
+    rows = np.concatenate([first.points[np.array(others, dtype=np.intp).reshape(-1, len(base))]
+                           if others else np.zeros((0, len(base), 3)),
+                           carried, _mean(carried[ok])[None]])  # fmt: skip
     rot, trans, res, problems = _fit(body, rows)
-    starts = [c * (total + 1) for c in range(len(perms))]
+    at = len(others)  # frame 0's row of the base labelling
+    starts = [*range(at), at]
     try:
-        reference = _decide(first, body, (rot[starts], trans[starts], res[starts]),
+        reference = _decide(_Frame(first.points, [*others, base]), body,
+                            (rot[starts], trans[starts], res[starts]),
                             [problems[i] for i in starts])  # fmt: skip
     except MarkersInvalid:
         return None, ()
-    at = starts[first.candidates.index(reference.indices)]
+    if reference.indices != base:
+        return None, ()  # another labelling won: the general path
     chosen = slice(at, at + total)
     passed = ok & problems.passed[chosen]
     window.points[passed] = rows[chosen][passed]
-    window.indices[passed] = nearest[:, perms[at // (total + 1)]][passed]
+    window.indices[passed] = nearest[passed]
     window.labelled |= passed
     end = at + total
     return (rot[end], trans[end], res[end], problems[end]), tuple(np.flatnonzero(ok).tolist())
