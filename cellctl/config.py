@@ -36,7 +36,13 @@ from pydantic import (
     model_validator,
 )
 
-from cellctl.layout import layout_symmetries, relabelling_text, spread_ratio
+from cellctl.layout import (
+    layout_symmetries,
+    min_distance,
+    relabelling_text,
+    spread_ratio,
+    symmetry_warning,
+)
 from cellctl.recipes_csv import CSV_COLUMNS as CSV_COLUMNS
 from cellctl.recipes_csv import csv_column, read_recipes_csv
 from cellctl.registration import register
@@ -219,6 +225,27 @@ class MocapConfig(_Model):
         return self.port if self.port is not None else MOCAP_DEFAULT_PORTS[self.source]
 
 
+class WorkArea(_Model):
+    """An axis-aligned box in the home tool frame {R0} (mm): where a casting's origin
+    must lie. Points too far from it to belong to such a casting are ignored."""
+
+    x: Range
+    y: Range
+    z: Range
+
+    @field_validator("x", "y", "z")
+    @classmethod
+    def _ordered(cls, v: tuple[float, float]) -> tuple[float, float]:
+        if not v[0] < v[1]:
+            raise ValueError(f"expected [min, max] with min < max, got {list(v)}")
+        return v
+
+
+#: The labelling tolerance in standard deviations of a pairwise distance (sqrt(2) sigma):
+#: a true distance falls outside with probability 2e-9 (docs/solver.md, "Labelling").
+LABELLING_SIGMAS = 6.0
+
+
 class SolverConfig(_Model):
     method: Literal["kabsch", "paper"] = "kabsch"
     #: marker noise per axis (mm), sets the labelling tolerance and residual checks
@@ -232,6 +259,8 @@ class SolverConfig(_Model):
     calibration_frames: Annotated[int, Field(ge=1)] = 100
     #: time allowed to collect a window of frames before MOCAP_LOST / MARKERS_INVALID
     measure_timeout: PositiveSeconds = 3.0
+    #: where a casting's origin must lie, in {R0}; None: anywhere in view
+    work_area: WorkArea | None = None
 
     @field_validator("up_axis")
     @classmethod
@@ -241,8 +270,8 @@ class SolverConfig(_Model):
         return v
 
     def labelling_tolerance(self, extra_mm: float = 0.0) -> float:
-        """Distance tolerance of the labelling (mm): max(1.5, 4 sqrt(2) sigma) + extra."""
-        return max(1.5, 4.0 * math.sqrt(2.0) * self.marker_sigma) + extra_mm
+        """Distance tolerance of the labelling (mm): max(1.5, 6 sqrt(2) sigma) + extra."""
+        return max(1.5, LABELLING_SIGMAS * math.sqrt(2.0) * self.marker_sigma) + extra_mm
 
 
 class CalibrationConfig(_Model):
@@ -417,6 +446,14 @@ class CellConfig(_Model):
         ]
         for where, model in self.marker_models():
             ratio = spread_ratio(model.points())
+            extra = next((r.tolerance for r in self.recipes.values() if r.markers is model), 0.0)
+            ghost = 2.0 * self.solver.labelling_tolerance(extra)
+            closest = min_distance(model.points())
+            if closest <= ghost:
+                problems.append(
+                    f"{where}: two markers are {closest:.1f} mm apart, within twice the labelling "
+                    f"tolerance ({ghost:.1f} mm): every frame would be refused as a ghost"
+                )
             if ratio < self.solver.collinear_ratio:
                 problems.append(
                     f"{where}: markers are nearly collinear (spread ratio {ratio:.3f} < "
@@ -830,20 +867,13 @@ def layout_errors(config: CellConfig) -> list[str]:
 
 
 def layout_warnings(config: CellConfig) -> list[str]:
-    """Marker layouts whose labels distances alone cannot tell apart (docs/solver.md).
-
-    Such a layout still solves, but only through the up prior: a body tilted past
-    `solver.max_tilt_deg` would be refused, and a wrong `solver.up_axis` flips it.
-    """
+    """Marker layouts whose labels distances alone cannot tell apart (docs/solver.md),
+    each saying what the cell will do with such a body (`layout.symmetry_warning`)."""
     warnings = []
     for where, model in config.marker_models():
+        noun = "rod" if where == "calibration.rod" else "casting"
         tol = _labelling_tolerance(config, where, model)
-        symmetries = layout_symmetries(model, tol)
-        if symmetries:
-            swaps = "; ".join(relabelling_text(s) for s in symmetries)
-            warnings.append(
-                f"{where}: marker layout is ambiguous by distances alone ({swaps} keeps every "
-                f"distance within {tol:.1f} mm); labels rest on the up prior solver.up_axis, "
-                "a scalene layout or a fourth marker removes the ambiguity"
-            )
+        warning = symmetry_warning(where, noun, model, tol)
+        if warning is not None:
+            warnings.append(warning)
     return warnings

@@ -1,46 +1,98 @@
 """Labelling: which unlabelled, unordered mocap point is which model marker.
 
-Interpretation tree (docs/solver.md, "Labelling"): a partial assignment
-is extended only by a point whose distances to every point already assigned
-match the model within `tol = max(1.5, 4 sqrt(2) sigma) + casting tolerance`, so
-strays drop out. Every complete assignment is then fitted (Kabsch, one batched
-call for all frames) and kept only if
+One frame (`label_frames`): an interpretation tree (docs/solver.md, "Marker
+labelling") extends a partial assignment only by a point whose distances to every
+point already assigned match the model within the labelling tolerance `tol`
+(`SolverConfig.labelling_tolerance`), so strays drop out. Every complete
+assignment is fitted (Kabsch, one batched call) and kept only if
 
 - the labelled points are not near-collinear (s2/s1 >= solver.collinear_ratio),
-- no marker residual exceeds `tol` and the RMS residual is within 3 sigma + the
-  casting tolerance,
+- no marker residual exceeds `tol`, and the residual sum of squares is within the
+  chi-square bound for the number of markers (`rms_limit`: a true frame is dropped
+  with probability FALSE_DROP_RATE),
 - the body z axis is within solver.max_tilt_deg of solver.up_axis (the up prior:
-  it resolves mirror layouts such as A/B or D/E swapped, which flip z).
+  it resolves mirror layouts such as A/B or D/E swapped, which flip z),
+- the body origin lies in the work area, when one is given.
 
-More than one physically different pose surviving is "ambiguous". Every refusal
-is a MarkersInvalid whose reason says what was wrong; no numpy error escapes.
-Several frames are labelled one by one and must agree (`average_frames`).
+More than one physically different pose surviving is "ambiguous". Two points closer
+than `2 tol` refuse the frame: either could be taken for the same ball (a ghost,
+a duplicate or a merged marker).
+
+A window of frames (`label_body`) labels one known body: one frame fully, then the
+others by carrying its labels to the nearest points (checked like a full labelling),
+falling back to the tree for a frame where that fails. The frames that agree are
+averaged; what the body consumed in each frame is returned as indices, so the next
+body (the tool markers, then the casting) is labelled among what is left
+(`leftover_points`), and `second_instance` refuses a window whose leftovers could be
+a second copy of the body. Every refusal is a MarkersInvalid whose reason says what
+was wrong; no numpy error escapes.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 from collections import Counter
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
+from typing import overload
 
 import numpy as np
-from numpy.typing import ArrayLike
+from numpy.typing import ArrayLike, NDArray
 
 from cellctl.config import MarkerModel, SolverConfig
 from cellctl.faults import MarkersInvalid
 from cellctl.layout import spread_ratio
 from cellctl.registration import FloatArray, kabsch_batch, residuals_batch
-from cellctl.transform import Transform
 
-#: The RMS residual a fit may have, in units of solver.marker_sigma (plus tolerance).
-RMS_SIGMAS = 3.0
+BoolArray = NDArray[np.bool_]
+IntArray = NDArray[np.intp]
+#: a Kabsch fit checked: R_C_body (3, 3), t_C_body (3,), residuals (M,), why refused or None
+Fit = tuple[FloatArray, FloatArray, FloatArray, str | None]
+
+#: Probability that the residual test drops a true frame (chi-square bound, per frame).
+FALSE_DROP_RATE = 1e-6
 #: Give up on a frame whose points allow more complete labellings than this.
 MAX_CANDIDATES = 64
 #: ... or whose interpretation tree grows beyond this many nodes (many strays).
 MAX_TREE_NODES = 20000
 #: A frame with more points than this is refused before any O(N^2) work.
 MAX_POINTS = 256
+#: Two points closer than this many labelling tolerances could both pass for one ball.
+GHOST_TOLERANCES = 2.0
+
+
+@dataclass(frozen=True)
+class RejectedFrame:
+    """A frame of a window left out of the average, and why."""
+
+    frame: int
+    reason: str
+
+    def __str__(self) -> str:
+        return f"frame {self.frame}: {self.reason}"
+
+
+@dataclass(frozen=True)
+class Region:
+    """An axis-aligned box of a frame {W} (e.g. the home tool frame {R0}), given in {C}:
+    where a body's origin must lie. `rotation`, `translation` are T_C_W; bounds in mm."""
+
+    rotation: FloatArray
+    translation: FloatArray
+    low: FloatArray
+    high: FloatArray
+
+    def contains(self, points_c: FloatArray) -> BoolArray:
+        """Points (..., 3) in {C} -> (...) bool, inside the box."""
+        w = (points_c - self.translation) @ self.rotation
+        return np.asarray(((w >= self.low) & (w <= self.high)).all(axis=-1))
+
+    def distance(self, points_c: FloatArray) -> FloatArray:
+        """Points (..., 3) in {C} -> (...) distance (mm) to the box, 0 inside."""
+        w = (points_c - self.translation) @ self.rotation
+        gap = np.maximum(np.maximum(self.low - w, w - self.high), 0.0)
+        return np.asarray(np.sqrt((gap * gap).sum(axis=-1)))
 
 
 @dataclass(frozen=True, eq=False)
@@ -59,15 +111,143 @@ class Labelled:
 
 
 @dataclass(frozen=True, eq=False)
+class Leftovers:
+    """The points of a window's used frames that no known body consumed."""
+
+    #: the window's frame index of each row
+    frames: tuple[int, ...]
+    #: (U, N, 3), NaN where there is no point left
+    points: FloatArray
+
+    def frame_points(self) -> list[FloatArray]:
+        """Each row's points: label the next known body among these (the tool first, then
+        the casting); what that labels indexes these arrays."""
+        return [p[~np.isnan(p[:, 0])] for p in self.points]
+
+
+@dataclass(frozen=True, eq=False)
 class Averaged:
-    """Labelled points averaged over the frames that agree."""
+    """One body labelled over a window: its points averaged over the frames that agree."""
 
     labels: tuple[str, ...]
+    #: (M, 3) mean of the used frames, model order
     points: FloatArray
-    frames_used: int
+    #: the frames averaged, ascending
+    used: tuple[int, ...]
     frames_total: int
-    #: why each unused frame was left out, "frame i: reason"
-    rejected: tuple[str, ...]
+    #: the frames left out, ascending, with why
+    rejected: tuple[RejectedFrame, ...]
+    #: per frame, the indices of the points labelled as this body (() when none)
+    consumed: tuple[tuple[int, ...], ...]
+    #: the used frames' points this body did not consume
+    leftovers: Leftovers = field(default_factory=lambda: Leftovers((), np.zeros((0, 0, 3))))
+    #: the fit of `points` (R, t, residuals, problem) when the labelling made it already
+    fit: Fit | None = None
+
+    @property
+    def frames_used(self) -> int:
+        return len(self.used)
+
+
+@dataclass(frozen=True)
+class Body:
+    """A known body to label: its model and the numbers its checks use, derived once."""
+
+    labels: tuple[str, ...]
+    model: FloatArray
+    tol: float
+    rms_limit: float
+    up: FloatArray
+    max_tilt_deg: float
+    collinear_ratio: float
+    area: Region | None
+
+    #: the model's distinct pairwise distances (P,), upper triangle order
+    pair_distances: FloatArray
+    #: the largest distance of a marker from the model origin (mm)
+    radius: float
+
+    @functools.cached_property
+    def distances(self) -> FloatArray:
+        """The model's pairwise distances (M, M)."""
+        return _distances(self.model)
+
+    @property
+    def min_cos_tilt(self) -> float:
+        return math.cos(math.radians(self.max_tilt_deg))
+
+    @classmethod
+    def of(cls, model: MarkerModel, cfg: SolverConfig, tolerance_mm: float = 0.0,
+           area: Region | None = None) -> Body:  # fmt: skip
+        """`tolerance_mm`: the casting tolerance (0 for the rod); `area`: where the body's
+        origin must lie (None: anywhere)."""
+        # a few markers: plain floats are cheaper than numpy's call overhead here
+        coords = list(model.markers.values())
+        n = len(coords)
+        pairs = [math.dist(coords[i], coords[j]) for i in range(n) for j in range(i + 1, n)]
+        norm = math.hypot(*cfg.up_axis)
+        return cls(model.labels, np.array(coords, dtype=float),
+                   cfg.labelling_tolerance(tolerance_mm),
+                   rms_limit(n, cfg.marker_sigma, tolerance_mm),
+                   np.array([v / norm for v in cfg.up_axis]), cfg.max_tilt_deg,
+                   cfg.collinear_ratio, area, np.array(pairs),
+                   max(math.hypot(*c) for c in coords))  # fmt: skip
+
+
+@functools.cache
+def _pairs(n: int) -> tuple[IntArray, IntArray]:
+    """Index pairs i < j of n points (np.triu_indices, remembered)."""
+    i, j = np.triu_indices(n, k=1)
+    return i, j
+
+
+def _mean(points: FloatArray) -> FloatArray:
+    """Mean over the first axis (one reduction; np.mean's wrapper costs more here)."""
+    return np.asarray(points.sum(axis=0) * (1.0 / len(points)))
+
+
+# --- the chi-square bound of the residual -------------------------------------------
+
+
+def chi2_sf(x: float, dof: int) -> float:
+    """P(X > x) for X chi-square with `dof` degrees of freedom (closed form, dof >= 1)."""
+    h = x / 2.0
+    if dof % 2 == 0:
+        term = total = 1.0
+        for i in range(1, dof // 2):
+            term *= h / i
+            total += term
+        return math.exp(-h) * total
+    total = math.erfc(math.sqrt(h))
+    term = math.sqrt(h) * math.exp(-h) / math.gamma(1.5)
+    for i in range(1, (dof - 1) // 2 + 1):
+        total += term
+        term *= h / (i + 0.5)
+    return total
+
+
+@functools.cache
+def chi2_quantile(p_exceed: float, dof: int) -> float:
+    """The x with P(X > x) = p_exceed, X chi-square with `dof` degrees of freedom."""
+    lo, hi = 0.0, 10.0 * dof + 200.0
+    for _ in range(100):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if chi2_sf(mid, dof) > p_exceed else (lo, mid)
+    return hi
+
+
+def rms_limit(markers: int, sigma: float, tolerance_mm: float = 0.0) -> float:
+    """The RMS residual a fit of `markers` markers may have (mm).
+
+    Under isotropic noise sigma the residual sum of squares of a rigid fit is
+    sigma^2 chi-square with 3M - 6 degrees of freedom; the bound is its quantile at
+    FALSE_DROP_RATE, as an RMS, plus the casting tolerance (which is not noise).
+    """
+    dof = max(1, 3 * markers - 6)
+    return sigma * math.sqrt(chi2_quantile(FALSE_DROP_RATE, dof) / markers) + tolerance_mm
+
+
+# --- one frame: the interpretation tree -----------------------------------------------
 
 
 @dataclass
@@ -97,8 +277,22 @@ def _as_points(frame: ArrayLike) -> FloatArray:
 
 
 def _distances(points: FloatArray) -> FloatArray:
-    diff = points[:, None, :] - points[None, :, :]
-    return np.asarray(np.sqrt(np.einsum("ijk,ijk->ij", diff, diff)))
+    """Pairwise distances of points (..., N, 3) -> (..., N, N)."""
+    diff = points[..., :, None, :] - points[..., None, :, :]
+    return np.asarray(np.sqrt(np.einsum("...ijk,...ijk->...ij", diff, diff)))
+
+
+def _ghost_problem(d: FloatArray, tol: float) -> str | None:
+    """Two points closer than GHOST_TOLERANCES tol: either could pass for the same ball."""
+    radius = GHOST_TOLERANCES * tol
+    if np.count_nonzero(d < radius) <= len(d):  # only the diagonal
+        return None
+    close = np.triu(d < radius, k=1)
+    i, j = (int(v) for v in np.argwhere(close)[0])
+    return (
+        f"points {i} and {j} are {d[i, j]:.2f} mm apart, within {GHOST_TOLERANCES:g}x the "
+        f"labelling tolerance ({radius:.2f} mm): a ghost, duplicate or merged marker"
+    )
 
 
 def _masks(d: FloatArray, dm: FloatArray, tol: float) -> list[list[list[int]]]:
@@ -164,8 +358,9 @@ def _tree(
 
 
 def _no_match_reason(
-    points: FloatArray, labels: tuple[str, ...], masks: list[list[list[int]]], cfg: SolverConfig
-) -> str:
+    points: FloatArray, labels: tuple[str, ...], masks: list[list[list[int]]],
+    collinear_ratio: float,
+) -> str:  # fmt: skip
     """Why no complete labelling exists: which markers are missing (and a degenerate cloud).
 
     Of a mirror pair (A/B, D/E) the missing one cannot be told by distances: either
@@ -181,111 +376,102 @@ def _no_match_reason(
             f"marker(s) {', '.join(missing)} not found among {len(points)} points "
             f"(matched {', '.join(found)} only)"
         )
-    if len(points) == len(labels) and spread_ratio(points) < cfg.collinear_ratio:
+    if len(points) == len(labels) and spread_ratio(points) < collinear_ratio:
         reason += f"; the {len(points)} points are near-collinear"
     return reason
 
 
-def _prepare(
-    frame: ArrayLike, labels: tuple[str, ...], dm: FloatArray, tol: float,
-    cfg: SolverConfig,
-) -> _Frame:  # fmt: skip
+def _prepare(frame: ArrayLike, body: Body, dm: FloatArray) -> _Frame:
     """Validate one frame and run its interpretation tree."""
     try:
         pts = _as_points(frame)
-        m = len(labels)
+        labels, m = body.labels, len(body.labels)
         if len(pts) < m:
             raise MarkersInvalid(
                 f"{len(pts)} points, the model needs {m} ({', '.join(labels)}): marker(s) missing"
             )
         d = _distances(pts)
-        close = d < tol
-        if np.count_nonzero(close) > len(pts):  # more than the diagonal
-            i, j = (int(v) for v in np.argwhere(np.triu(close, k=1))[0])
-            raise MarkersInvalid(
-                f"points {i} and {j} are {d[i, j]:.2f} mm apart, within the labelling "
-                f"tolerance {tol:.2f} mm (duplicate or merged marker)"
-            )
-        masks = _masks(d, dm, tol)
+        ghost = _ghost_problem(d, body.tol)
+        if ghost is not None:
+            raise MarkersInvalid(ghost)
+        masks = _masks(d, dm, body.tol)
         candidates, _ = _tree(masks, len(pts), m)
         if not candidates:
-            raise MarkersInvalid(_no_match_reason(pts, labels, masks, cfg))
+            raise MarkersInvalid(_no_match_reason(pts, labels, masks, body.collinear_ratio))
     except MarkersInvalid as err:
         return _Frame(np.zeros((0, 3)), [], err)
     return _Frame(pts, candidates)
 
 
-def _candidate_problems(
-    labels: tuple[str, ...],
-    rotation: FloatArray,
-    residuals: FloatArray,
-    ratio: FloatArray,
-    cfg: SolverConfig,
-    tolerance_mm: float,
-) -> list[str | None]:
-    """Why each fit (batched over the first axis) is refused, None when it passes.
-
-    `ratio` is the labelled points' spread ratio s2/s1.
-    """
-    tol = cfg.labelling_tolerance(tolerance_mm)
-    rms_limit = RMS_SIGMAS * cfg.marker_sigma + tolerance_mm
-    rms = np.sqrt(np.einsum("...m,...m->...", residuals, residuals) / residuals.shape[-1])
-    up = np.asarray(cfg.up_axis, dtype=float)
-    up = up / np.linalg.norm(up)
-    with np.errstate(invalid="ignore"):
-        tilt = np.degrees(np.arccos(np.clip(rotation[..., :, 2] @ up, -1.0, 1.0)))
-    worst = np.argmax(np.nan_to_num(residuals, nan=np.inf), axis=-1)
-    worst_res = np.take_along_axis(residuals, worst[..., None], axis=-1)[..., 0]
-    degenerate = ~(ratio >= cfg.collinear_ratio) | ~np.isfinite(rotation).all(axis=(-2, -1))
-    refused = degenerate | ~(worst_res <= tol) | ~(rms <= rms_limit) | ~(tilt <= cfg.max_tilt_deg)
-    out: list[str | None] = [None] * len(residuals)
-    for b in np.flatnonzero(refused).tolist():
-        if degenerate[b]:
-            out[b] = (
-                f"the markers are near-collinear (spread ratio {ratio[b]:.3f} < "
-                f"{cfg.collinear_ratio})"
-            )
-        elif not worst_res[b] <= tol:
-            out[b] = (
-                f"marker {labels[worst[b]]} is {worst_res[b]:.2f} mm off the model "
-                f"(tolerance {tol:.2f} mm)"
-            )
-        elif not rms[b] <= rms_limit:
-            out[b] = f"RMS residual {rms[b]:.2f} mm exceeds {rms_limit:.2f} mm"
-        else:
-            out[b] = (
-                f"body z is {tilt[b]:.1f} deg from up (solver.max_tilt_deg "
-                f"{cfg.max_tilt_deg}): upside down or mirror-labelled"
-            )
-    return out
+def _fit(body: Body, measured: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray,
+                                                   _Problems]:  # fmt: skip
+    """Kabsch fits of labelled sets (B, M, 3) and why each is refused (None: passes)."""
+    rot, trans, spread = kabsch_batch(body.model, measured)
+    res = residuals_batch(body.model, measured, rot, trans)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ratio = np.sqrt(spread[:, 1] / spread[:, 0])  # NaN counts as degenerate
+    return rot, trans, res, _Problems(body, rot, trans, res, ratio)
 
 
-def fit_problem(
-    labels: tuple[str, ...],
-    points: ArrayLike,
-    pose: Transform,
-    residuals: ArrayLike,
-    cfg: SolverConfig,
-    tolerance_mm: float = 0.0,
-) -> str | None:
-    """Why one fit of labelled points is refused (the labelling's checks), None if it passes."""
-    return _candidate_problems(
-        labels,
-        pose.rotation[None],
-        np.asarray(residuals, dtype=float)[None],
-        np.array([spread_ratio(np.asarray(points, dtype=float))]),
-        cfg,
-        tolerance_mm,
-    )[0]
+class _Problems(Sequence[str | None]):
+    """Why each fit of a batch is refused (None: it passes), worded only when asked."""
+
+    def __init__(self, body: Body, rotation: FloatArray, translation: FloatArray,
+                 residuals: FloatArray, ratio: FloatArray) -> None:  # fmt: skip
+        self.body, self.rotation, self.residuals, self.ratio = body, rotation, residuals, ratio
+        self.rms = np.sqrt((residuals * residuals).sum(axis=-1) * (1.0 / residuals.shape[-1]))
+        self.cos_tilt = rotation[..., :, 2] @ body.up
+        self.worst = residuals.max(axis=-1)
+        # NaN (an undetermined pose) fails every comparison, so it is refused
+        passed = (ratio >= body.collinear_ratio) & (self.worst <= body.tol)
+        passed &= (self.rms <= body.rms_limit) & (self.cos_tilt >= body.min_cos_tilt)
+        if body.area is not None:
+            passed &= body.area.contains(translation)
+        self.passed: BoolArray = passed
+
+    def __len__(self) -> int:
+        return len(self.passed)
+
+    @overload
+    def __getitem__(self, b: int) -> str | None: ...
+    @overload
+    def __getitem__(self, b: slice) -> list[str | None]: ...
+    def __getitem__(self, b: int | slice) -> str | list[str | None] | None:
+        if isinstance(b, slice):
+            return [self[i] for i in range(*b.indices(len(self)))]
+        return None if self.passed[b] else self._reason(b)
+
+    def _reason(self, b: int) -> str:
+        body = self.body
+        if not (self.ratio[b] >= body.collinear_ratio and np.isfinite(self.rotation[b]).all()):
+            return (f"the markers are near-collinear (spread ratio {self.ratio[b]:.3f} < "
+                    f"{body.collinear_ratio})")  # fmt: skip
+        if not self.worst[b] <= body.tol:
+            label = body.labels[int(np.argmax(self.residuals[b]))]
+            return (f"marker {label} is {self.worst[b]:.2f} mm off the model "
+                    f"(tolerance {body.tol:.2f} mm)")  # fmt: skip
+        if not self.rms[b] <= body.rms_limit:
+            return f"RMS residual {self.rms[b]:.2f} mm exceeds {body.rms_limit:.2f} mm"
+        if not self.cos_tilt[b] >= body.min_cos_tilt:
+            tilt = math.degrees(math.acos(max(-1.0, min(1.0, float(self.cos_tilt[b])))))
+            return (f"body z is {tilt:.1f} deg from up (solver.max_tilt_deg "
+                    f"{body.max_tilt_deg}): upside down or mirror-labelled")  # fmt: skip
+        return "the body's origin is outside solver.work_area"
+
+
+def fit_checked(points: ArrayLike, body: Body) -> tuple[FloatArray, FloatArray, FloatArray,
+                                                         str | None]:  # fmt: skip
+    """Kabsch fit of labelled points (M, 3), model order: `(R_C_body, t_C_body, residuals,
+    problem)`, the problem being why the labelling's checks refuse it (None: passes)."""
+    rot, trans, res, problems = _fit(body, np.asarray(points, dtype=float)[None])
+    return rot[0], trans[0], res[0], problems[0]
 
 
 def _decide(
     frame: _Frame,
-    labels: tuple[str, ...],
+    body: Body,
     poses: tuple[FloatArray, FloatArray, FloatArray],
-    problems: list[str | None],
-    model_pts: FloatArray,
-    tol: float,
+    problems: Sequence[str | None],
 ) -> Labelled:
     """Pick the one surviving candidate of a frame, or say why there is none or several."""
     rot, _, res = poses
@@ -293,40 +479,39 @@ def _decide(
     if not alive:
         rms = np.nan_to_num(np.mean(res**2, axis=-1), nan=np.inf)
         raise MarkersInvalid(f"no labelling passes the checks: {problems[int(np.argmin(rms))]}")
-    order = sorted(alive, key=lambda i: float(np.mean(res[i] ** 2)))
+    sq = (res * res).sum(axis=-1).tolist()
+    order = sorted(alive, key=lambda i: sq[i])
     chosen = order[0]
     if len(order) > 1:
-        _check_one_pose(frame, labels, order, poses, model_pts, tol)
+        _check_one_pose(frame, body, order, poses)
     idx = frame.candidates[chosen]
     return Labelled(
-        labels=labels,
+        labels=body.labels,
         points=frame.points[list(idx)],
         indices=idx,
         rotation=rot[chosen],
         residuals=res[chosen],
-        strays=len(frame.points) - len(labels),
+        strays=len(frame.points) - len(body.labels),
     )
 
 
 def _check_one_pose(
     frame: _Frame,
-    labels: tuple[str, ...],
+    body: Body,
     order: list[int],
     poses: tuple[FloatArray, FloatArray, FloatArray],
-    model_pts: FloatArray,
-    tol: float,
 ) -> None:
     """Several labellings survive: fine if they place the body alike, else ambiguous."""
     rot, trans, _ = poses
     chosen = order[0]
-    placed = np.einsum("sij,mj->smi", rot[order], model_pts) + trans[order][:, None, :]
+    placed = np.einsum("sij,mj->smi", rot[order], body.model) + trans[order][:, None, :]
     apart = np.linalg.norm(placed - placed[0], axis=-1).max(axis=-1)
-    if (apart > tol).any():
-        other = order[int(np.argmax(apart > tol))]
+    if (apart > body.tol).any():
+        other = order[int(np.argmax(apart > body.tol))]
         raise MarkersInvalid(
-            f"ambiguous: {_describe(labels, frame.candidates[chosen])} and "
-            f"{_describe(labels, frame.candidates[other])} both fit, placing the body up to "
-            f"{apart.max():.0f} mm apart; use a scalene layout or a fourth marker"
+            f"ambiguous: {_describe(body.labels, frame.candidates[chosen])} and "
+            f"{_describe(body.labels, frame.candidates[other])} both fit, placing the body up "
+            f"to {apart.max():.0f} mm apart; use a scalene layout or a fourth marker"
         )
 
 
@@ -334,30 +519,17 @@ def _describe(labels: tuple[str, ...], idx: tuple[int, ...]) -> str:
     return "{" + ", ".join(f"{lab}=p{i}" for lab, i in zip(labels, idx, strict=True)) + "}"
 
 
-def label_frames(
-    frames: Sequence[ArrayLike],
-    model: MarkerModel,
-    cfg: SolverConfig,
-    tolerance_mm: float = 0.0,
-) -> list[Labelled | MarkersInvalid]:
-    """Label each frame on its own; a frame that fails yields its MarkersInvalid."""
-    labels = model.labels
-    model_pts = model.points()
-    tol = cfg.labelling_tolerance(tolerance_mm)
-    dm = _distances(model_pts)
-    work = [_prepare(f, labels, dm, tol, cfg) for f in frames]
-    # all candidates of all frames in one batched fit
+def _label_full(frames: Sequence[ArrayLike], body: Body) -> list[Labelled | MarkersInvalid]:
+    """The interpretation tree on each frame; every candidate of every frame in one fit."""
+    dm = body.distances
+    work = [_prepare(f, body, dm) for f in frames]
     pool = np.concatenate([np.zeros((0, 3)), *(w.points for w in work)])
     offsets = np.cumsum([0, *(len(w.points) for w in work)])
     index = [
         off + np.asarray(c) for w, off in zip(work, offsets, strict=False) for c in w.candidates
     ]
-    measured = pool[np.array(index, dtype=int).reshape(-1, len(labels))]
-    rot, trans, spread = kabsch_batch(model_pts, measured)
-    res = residuals_batch(model_pts, measured, rot, trans)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        ratio = np.sqrt(spread[:, 1] / spread[:, 0])
-    problems = _candidate_problems(labels, rot, res, np.nan_to_num(ratio), cfg, tolerance_mm)
+    measured = pool[np.array(index, dtype=int).reshape(-1, len(body.labels))]
+    rot, trans, res, problems = _fit(body, measured)
     out: list[Labelled | MarkersInvalid] = []
     start = 0
     for w in work:
@@ -367,22 +539,35 @@ def label_frames(
         sl = slice(start, start + len(w.candidates))
         start = sl.stop
         try:
-            out.append(
-                _decide(w, labels, (rot[sl], trans[sl], res[sl]), problems[sl], model_pts, tol)
-            )
+            out.append(_decide(w, body, (rot[sl], trans[sl], res[sl]), problems[sl]))
         except MarkersInvalid as err:
             out.append(err)
     return out
 
 
+def label_frames(
+    frames: Sequence[ArrayLike],
+    model: MarkerModel,
+    cfg: SolverConfig,
+    tolerance_mm: float = 0.0,
+    area: Region | None = None,
+) -> list[Labelled | MarkersInvalid]:
+    """Label each frame on its own (the full tree); a frame that fails yields its refusal."""
+    return _label_full(frames, Body.of(model, cfg, tolerance_mm, area))
+
+
 def label_frame(
-    points: ArrayLike, model: MarkerModel, cfg: SolverConfig, tolerance_mm: float = 0.0
-) -> Labelled:
+    points: ArrayLike, model: MarkerModel, cfg: SolverConfig, tolerance_mm: float = 0.0,
+    area: Region | None = None,
+) -> Labelled:  # fmt: skip
     """Label one frame; raises MarkersInvalid (missing, ambiguous, degenerate, NaN, too few)."""
-    result = label_frames([points], model, cfg, tolerance_mm)[0]
+    result = label_frames([points], model, cfg, tolerance_mm, area)[0]
     if isinstance(result, MarkersInvalid):
         raise result
     return result
+
+
+# --- a window: one body ---------------------------------------------------------------
 
 
 def min_good_frames(total: int) -> int:
@@ -390,56 +575,299 @@ def min_good_frames(total: int) -> int:
     return max(1, math.ceil(total / 2))
 
 
-def _summary(failures: list[tuple[int, str]]) -> str:
-    counts = Counter(reason for _, reason in failures)
+def _summary(failures: list[RejectedFrame]) -> str:
+    counts = Counter(f.reason for f in failures)
     parts = [f"{n}x {reason}" if n > 1 else reason for reason, n in counts.most_common(3)]
     more = len(counts) - 3
     return "; ".join(parts) + (f"; and {more} other reason(s)" if more > 0 else "")
 
 
-def average_frames(
-    frames: Sequence[ArrayLike],
-    model: MarkerModel,
-    cfg: SolverConfig,
-    tolerance_mm: float = 0.0,
-) -> Averaged:
-    """Label every frame, keep those that agree, average their points.
+def _stacked(frames: Sequence[ArrayLike]) -> tuple[FloatArray, BoolArray] | None:
+    """The window as one (K, N, 3) array of finite points and a (K, N) mask of real points
+    (NaN-padded where frames differ in size); None when any frame is malformed, so that
+    the per-frame path names what is wrong."""
+    try:
+        arr = np.asarray(frames, dtype=float)
+    except ValueError:  # frames of different sizes (or not numbers)
+        arr = np.zeros(0)
+    except TypeError:
+        return None
+    if arr.ndim == 3 and arr.shape[-1] == 3:
+        if arr.shape[1] > MAX_POINTS or not np.isfinite(arr.sum()):
+            return None  # the per-frame path names what is wrong
+        return arr, np.ones(arr.shape[:2], dtype=bool)
+    try:
+        parts = [np.asarray(f, dtype=float) for f in frames]
+    except (TypeError, ValueError):
+        return None
+    if any(p.ndim != 2 or p.shape[1] != 3 or len(p) > MAX_POINTS for p in parts if p.size):
+        return None
+    arr = np.full((len(parts), max(len(p) for p in parts), 3), np.nan)
+    for k, p in enumerate(parts):
+        arr[k, : len(p)] = p.reshape(-1, 3)
+    real = ~np.isnan(arr).all(axis=-1)
+    if not np.isfinite(arr[real]).all():
+        return None
+    return arr, real
 
-    A frame is used when it labels and each of its markers lies within the
-    labelling tolerance of the per-marker median over the labelled frames (so a
-    frame with flipped labels, or taken while the body moved, drops out). At least
-    `min_good_frames(K)` frames must be used, else MarkersInvalid.
+
+def _carry(reference: FloatArray, cloud: FloatArray,
+           body: Body) -> tuple[IntArray, BoolArray]:  # fmt: skip
+    """Labels of a reference frame carried to every frame by nearest neighbour.
+
+    `cloud` is (K, N, 3), padded with inf. Returns per frame the point index of each
+    marker (K, M) and whether the carry holds (K,): each marker's nearest point is
+    within tol of the reference, and no other point is within 3 tol of it (a ghost
+    within 2 tol of the ball itself would be; the full labelling then decides).
+    """
+    diff = cloud[:, None, :, :] - reference[None, :, None, :]
+    d2 = np.einsum("kmnj,kmnj->kmn", diff, diff)
+    nearest = d2.argmin(axis=-1)
+    within = d2.min(axis=-1) <= body.tol**2
+    crowded = (d2 < (3.0 * GHOST_TOLERANCES / 2.0 * body.tol) ** 2).sum(axis=-1) > 1
+    return nearest, (within & ~crowded).all(axis=-1)
+
+
+@dataclass
+class _Window:
+    """Per frame of a window: the labelled points and their indices, or why not."""
+
+    points: FloatArray  #: (K, M, 3)
+    indices: IntArray  #: (K, M)
+    labelled: BoolArray  #: (K,)
+    failures: dict[int, str]
+
+    @classmethod
+    def empty(cls, total: int, m: int) -> _Window:
+        return cls(np.zeros((total, m, 3)), np.zeros((total, m), dtype=np.intp),
+                   np.zeros(total, dtype=bool), {})  # fmt: skip
+
+    def open(self) -> list[int]:
+        """Frames neither labelled nor refused yet."""
+        return [k for k in np.flatnonzero(~self.labelled).tolist() if k not in self.failures]
+
+    def put(self, k: int, outcome: Labelled | MarkersInvalid) -> None:
+        if isinstance(outcome, MarkersInvalid):
+            self.failures[k] = outcome.reason
+        else:
+            self.points[k], self.indices[k] = outcome.points, outcome.indices
+            self.labelled[k] = True
+
+
+def label_body(frames: Sequence[ArrayLike], body: Body) -> Averaged:
+    """Label one known body in a window of frames and average the frames that agree.
+
+    The first frame that labels fully is the reference; every frame takes its labels
+    by nearest neighbour when that passes the same checks as a full labelling, and
+    is labelled fully otherwise. A frame is used when it labels and each of its
+    markers lies within the labelling tolerance of the per-marker median over the
+    labelled frames (a frame with flipped labels, or taken while the body moved,
+    drops out). At least `min_good_frames(K)` frames must be used, else
+    MarkersInvalid. `Averaged.consumed` says which points of each frame are the body,
+    `Averaged.leftovers` what is left.
     """
     total = len(frames)
     if total == 0:
         raise MarkersInvalid("no marker frames to measure")
-    need = min_good_frames(total)
-    tol = cfg.labelling_tolerance(tolerance_mm)
-    outcomes = label_frames(frames, model, cfg, tolerance_mm)
-    failures = [(i, o.reason) for i, o in enumerate(outcomes) if isinstance(o, MarkersInvalid)]
-    good = [(i, o) for i, o in enumerate(outcomes) if isinstance(o, Labelled)]
+    stacked = _stacked(frames)
+    window = _Window.empty(total, len(body.labels))
+    fit: Fit | None = None
+    included: tuple[int, ...] = ()
+    if stacked is not None:
+        fit, included = _carry_from_first(frames, stacked, body, window)
+        if fit is None:  # the first frames need the full tree
+            window = _Window.empty(total, len(body.labels))
+            for k in range(total):
+                first = _label_full([frames[k]], body)[0]
+                window.put(k, first)
+                if isinstance(first, Labelled):
+                    _carry_labels(first.points, stacked, body, window)
+                    break
+    rest = window.open()
+    if rest:
+        for k, o in zip(rest, _label_full([frames[k] for k in rest], body), strict=True):
+            window.put(k, o)
+    avg = _average(window, body, min_good_frames(total))
+    if avg.used != included:
+        fit = None  # the mean fitted is not of the frames used
+    return replace(avg, leftovers=_leftovers(frames, stacked, avg), fit=fit)
+
+
+def _carried(reference: FloatArray, stacked: tuple[FloatArray, BoolArray],
+             body: Body) -> tuple[IntArray, BoolArray, FloatArray]:  # fmt: skip
+    """Carry: point index per marker (K, M), whether it holds (K,), the points (K, M, 3)."""
+    cloud, real = stacked
+    far = np.where(real[..., None], cloud, np.inf)  # padding never matches
+    nearest, ok = _carry(reference, far, body)
+    return nearest, ok, far[np.arange(len(far))[:, None], nearest]
+
+
+def _carry_labels(reference: FloatArray, stacked: tuple[FloatArray, BoolArray], body: Body,
+                  window: _Window) -> None:  # fmt: skip
+    """Label the open frames the reference's labels carry to and that pass."""
+    nearest, ok, carried = _carried(reference, stacked, body)
+    passed = ok & _fit(body, carried)[3].passed & ~window.labelled
+    passed[list(window.failures)] = False
+    window.points[passed], window.indices[passed] = carried[passed], nearest[passed]
+    window.labelled |= passed
+
+
+def _up_score(points: FloatArray, candidate: tuple[int, ...], body: Body) -> float:
+    """How far up the body's z would point with this labelling, from its first three
+    markers' normal (a cheap guess to put the likely winner first; the fit decides)."""
+    q0, q1, q2 = (points[i].tolist() for i in candidate[:3])
+    m0, m1, m2 = (body.model[i].tolist() for i in range(3))
+    a, b = [q1[k] - q0[k] for k in range(3)], [q2[k] - q0[k] for k in range(3)]
+    c, d = [m1[k] - m0[k] for k in range(3)], [m2[k] - m0[k] for k in range(3)]
+    n = (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+    model_z = c[0] * d[1] - c[1] * d[0]  # the model normal's z component
+    up = body.up.tolist()
+    return math.copysign(1.0, model_z) * (n[0] * up[0] + n[1] * up[1] + n[2] * up[2])
+
+
+def _carry_from_first(frames: Sequence[ArrayLike], stacked: tuple[FloatArray, BoolArray],
+                      body: Body, window: _Window) -> tuple[Fit | None, tuple[int, ...]]:
+    """The common case in one batched fit: the labelling of frame 0 most likely to win
+    (`_up_score`) is carried to every frame; the carried frames, their mean and frame
+    0's other candidate labellings are fitted together, and frame 0's rows decide
+    exactly as its full labelling would.
+
+    Returns the fit of the mean and the frames in it (valid when those are the frames
+    used), or None when frame 0 does not settle it that simply (the general path).
+    """
+    first = _prepare(frames[0], body, body.distances)
+    if first.error is not None or not first.candidates:
+        return None, ()
+    candidates = sorted(first.candidates, key=lambda c: -_up_score(first.points, c, body))
+    base, others = candidates[0], candidates[1:]
+    nearest, ok, carried = _carried(first.points[list(base)], stacked, body)
+    if not ok[0]:
+        return None, ()
+    total = len(carried)
+    rows = np.concatenate([first.points[np.array(others, dtype=np.intp).reshape(-1, len(base))]
+                           if others else np.zeros((0, len(base), 3)),
+                           carried, _mean(carried[ok])[None]])  # fmt: skip
+    rot, trans, res, problems = _fit(body, rows)
+    at = len(others)  # frame 0's row of the base labelling
+    starts = [*range(at), at]
+    try:
+        reference = _decide(_Frame(first.points, [*others, base]), body,
+                            (rot[starts], trans[starts], res[starts]),
+                            [problems[i] for i in starts])  # fmt: skip
+    except MarkersInvalid:
+        return None, ()
+    if reference.indices != base:
+        return None, ()  # another labelling won: the general path
+    chosen = slice(at, at + total)
+    passed = ok & problems.passed[chosen]
+    window.points[passed] = rows[chosen][passed]
+    window.indices[passed] = nearest[passed]
+    window.labelled |= passed
+    end = at + total
+    return (rot[end], trans[end], res[end], problems[end]), tuple(np.flatnonzero(ok).tolist())
+
+
+def _average(window: _Window, body: Body, need: int) -> Averaged:
+    total = len(window.labelled)
+    failures = [RejectedFrame(k, r) for k, r in sorted(window.failures.items())]
+    good = np.flatnonzero(window.labelled)
     if len(good) < need:
         raise MarkersInvalid(
             f"only {len(good)} of {total} frames could be labelled (need {need}): "
             + _summary(failures)
         )
-    pts = np.stack([o.points for _, o in good])
-    off = np.linalg.norm(pts - np.median(pts, axis=0), axis=-1).max(axis=-1)
-    agree = off <= tol
+    pts = window.points[good]
+    ordered = np.sort(pts, axis=0)  # the median, without np.median's overhead
+    median = 0.5 * (ordered[len(pts) // 2] + ordered[(len(pts) - 1) // 2])
+    off = np.sqrt(((pts - median) ** 2).sum(axis=-1)).max(axis=-1)
+    agree = off <= body.tol
     if int(agree.sum()) < need:
         raise MarkersInvalid(
             f"labels disagree across frames: only {int(agree.sum())} of {total} frames agree "
-            f"within {tol:.2f} mm (need {need}); the body moved or labels flipped"
+            f"within {body.tol:.2f} mm (need {need}); the body moved or labels flipped"
         )
-    rejected = failures + [
-        (i, f"markers {off[k]:.2f} mm from the other frames'")
-        for k, (i, _) in enumerate(good)
-        if not agree[k]
-    ]
+    used = good[agree].tolist()
+    rejected = failures
+    if len(used) < len(good):
+        rejected = sorted(failures + [
+            RejectedFrame(k, f"markers {o:.2f} mm from the other frames'")
+            for k, o, a in zip(good.tolist(), off.tolist(), agree.tolist(), strict=True) if not a
+        ], key=lambda r: r.frame)  # fmt: skip
+    consumed: list[tuple[int, ...]] = [()] * total
+    for k, idx in zip(used, window.indices[used].tolist(), strict=True):
+        consumed[k] = tuple(idx)
     return Averaged(
-        labels=model.labels,
-        points=pts[agree].mean(axis=0),
-        frames_used=int(agree.sum()),
+        labels=body.labels,
+        points=_mean(pts[agree]),
+        used=tuple(used),
         frames_total=total,
-        rejected=tuple(f"frame {i}: {reason}" for i, reason in sorted(rejected)),
+        rejected=tuple(rejected),
+        consumed=tuple(consumed),
     )
+
+
+# --- what is left: a second copy of the body? -------------------------------------------
+
+
+def _leftovers(frames: Sequence[ArrayLike], stacked: tuple[FloatArray, BoolArray] | None,
+               avg: Averaged) -> Leftovers:  # fmt: skip
+    """What is left of the frames `avg` used once its points are taken out."""
+    used = list(avg.used)
+    if stacked is not None:
+        cloud = stacked[0][used]  # a copy (NaN padding)
+    else:  # frames of different forms: the used ones are valid (N, 3) point lists
+        parts = [np.asarray(frames[k], dtype=float).reshape(-1, 3) for k in used]
+        cloud = np.full((len(parts), max(len(p) for p in parts), 3), np.nan)
+        for row, p in enumerate(parts):
+            cloud[row, : len(p)] = p
+    rows = [r for r, k in enumerate(used) for _ in avg.consumed[k]]
+    cols = [i for k in used for i in avg.consumed[k]]
+    cloud[rows, cols] = np.nan
+    return Leftovers(avg.used, cloud)
+
+
+def second_instance(leftovers: Leftovers, body: Body) -> str | None:
+    """Why the window is ambiguous: points left over that could be a second copy of `body`.
+
+    Two left-over points at one of the model's pairwise distances (within the
+    labelling tolerance), at the same place in at least two of the used frames (in
+    the one frame when only one is used), could be two markers of a second instance
+    of the body whose other markers are hidden: the body labelled may be the wrong
+    one. Random strays do not repeat from frame to frame; a casting does. With a work
+    area, points too far from it to belong to a body whose origin lies in it are
+    ignored. None when nothing left over could be one.
+    """
+    tol, area = body.tol, body.area
+    dm = body.pair_distances
+    reach = body.radius + tol
+    cloud = leftovers.points
+    if cloud.shape[1] < 2:
+        return None
+    if area is not None:  # too far from the area to be part of a body inside it
+        far = ~(area.distance(cloud) <= reach)
+        cloud = np.where(far[..., None], np.nan, cloud)
+    i, j = _pairs(cloud.shape[1])
+    diff = cloud[:, i] - cloud[:, j]
+    d = np.sqrt((diff * diff).sum(axis=-1))  # (U, pairs); NaN for missing points: no match
+    hit = (np.abs(d[..., None] - dm) <= tol).any(axis=-1)
+    if not hit.any():
+        return None
+    found = [(leftovers.frames[r], cloud[r, i[p]], cloud[r, j[p]], float(d[r, p]))
+             for r, p in np.argwhere(hit).tolist()]  # fmt: skip
+    needed = min(2, len(leftovers.frames))
+    for k, a, b, dist in found:
+        seen = {k}
+        for k2, a2, b2, _ in found:
+            if k2 not in seen and (
+                (np.linalg.norm(a - a2) <= tol and np.linalg.norm(b - b2) <= tol)
+                or (np.linalg.norm(a - b2) <= tol and np.linalg.norm(b - a2) <= tol)
+            ):
+                seen.add(k2)
+        if len(seen) >= needed:
+            return (
+                f"ambiguous: two points left over after labelling are {dist:.1f} mm apart (a "
+                f"distance of the model) in {len(seen)} frames: a second casting of this "
+                "recipe may be in view, so the one labelled may be the wrong one; clear the "
+                "view or set solver.work_area"
+            )
+    return None

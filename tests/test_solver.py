@@ -191,7 +191,7 @@ def test_calibrated_tool_frame_is_right_handed_with_z_up() -> None:
 
 
 def _accuracy(method: str, sigma: float, k: int, trials: int, seed: int) -> tuple[float, float]:
-    """p95 (OO' mm, plate rotation deg) of the full pipeline at SOLVER_NOTES' geometry."""
+    """p95 (OO' mm, plate rotation deg) of the full pipeline at the geometry of docs/solver.md."""
     rng = np.random.default_rng(seed)
     cfg = make_cfg(method)
     cfg = cfg.model_copy(update={
@@ -222,7 +222,7 @@ def _accuracy(method: str, sigma: float, k: int, trials: int, seed: int) -> tupl
 def test_noisy_errors_stay_inside_the_solver_notes_figures(
     method: str, sigma: float, k: int, bound: tuple[float, float]
 ) -> None:
-    """p95 over 150 random cycles within 25 % of the SOLVER_NOTES table (sampling spread)."""
+    """p95 over 150 random cycles within 25 % of docs/solver.md's table (sampling spread)."""
     oo, rot = _accuracy(method, sigma, k, 150, seed=k)
     assert oo <= 1.25 * bound[0] and rot <= 1.25 * bound[1]
     assert oo >= 0.5 * bound[0]  # and the noise really went through
@@ -290,7 +290,7 @@ def test_a_window_with_bad_frames_reports_them_and_stays_json_safe() -> None:
     frames[5] = np.array([[math.nan, 0.0, 0.0]] * 4)
     sol = solve_cycle(frames, cfg.recipes[7], cal, cfg)
     assert sol.frames_used == 8 and sol.frames_total == 10
-    assert [r.split(":")[0] for r in sol.rejected] == ["frame 2", "frame 5"]
+    assert [r.frame for r in sol.rejected] == [2, 5]
     doc = json.loads(json.dumps(sol.to_dict(), allow_nan=False))
     assert doc["oat"] == sol.oat._asdict() and doc["labels"] == ["A", "B", "C"]
     assert Transform.from_list(doc["motion"]).distance_to(sol.motion) == (0.0, 0.0)

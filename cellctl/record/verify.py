@@ -19,7 +19,6 @@ Two ways to re-solve, with the same verdicts:
 from __future__ import annotations
 
 import contextlib
-import re
 from collections import defaultdict
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -32,7 +31,8 @@ from cellctl.config import CellConfig, ConfigError, Recipe
 from cellctl.faults import CellFault, FaultCode, NotCalibrated, OutOfLimits, UnknownRecipe
 from cellctl.record.cycles import CycleRecord, Frame
 from cellctl.solver import Calibration, calibrate, check_limits, resolve_batch, solve_cycle
-from cellctl.transform import FloatArray, Transform, rotation_angles_deg
+from cellctl.transform import FloatArray, Transform
+from cellctl.transform_batch import matrices_from_oat, rotation_angles_deg
 
 TOLERANCE_MM = 1e-6
 TOLERANCE_DEG = 1e-6
@@ -42,7 +42,6 @@ MEAN_TOLERANCE_MM = 1e-9
 SOLVER_FAULTS = frozenset({FaultCode.MARKERS_INVALID, FaultCode.OUT_OF_LIMITS,
                            FaultCode.UNKNOWN_RECIPE, FaultCode.NOT_CALIBRATED,
                            FaultCode.CALIBRATION_INVALID})
-_REJECTED_FRAME = re.compile(r"^frame (\d+):")
 _KEYS = 1024  #: recorded dicts whose cache key is remembered
 
 
@@ -299,9 +298,9 @@ def _fast_inputs(index: int, job: _Job) -> _Fast | None:
     try:
         labels = tuple(solution["labels"])
         target = np.array([solution["mean_markers"][label] for label in labels], dtype=float)
-        rejected = {int(m.group(1)) for r in solution["rejected"]
-                    if (m := _REJECTED_FRAME.match(str(r)))}
-        used = [f for k, f in enumerate(cycle.measure) if k not in rejected]
+        frames = cycle.measure
+        # older recordings have no used_frames (KeyError): the full re-solve decides them
+        used = [frames[k] for k in solution["used_frames"] if 0 <= k < len(frames)]
         if labels != recipe.markers.labels or len(used) != solution["frames_used"] or not used:
             return None
         try:
@@ -403,24 +402,8 @@ def _matches_sent(group: list[_Fast], rotation: FloatArray,
         if isinstance(recorded, dict):
             with contextlib.suppress(KeyError, TypeError, ValueError):  # judge tells what it is
                 oat[k] = [float(recorded[key]) for key in "xyzoat"]
-    o, a, t = np.radians(oat[:, 3:]).T
-    sent = _rotations_z(o) @ _rotations_y(a) @ _rotations_z(t)  # Transform.from_oat, batched
+    sent = matrices_from_oat(oat[:, 3:])
     dt = np.linalg.norm(oat[:, :3] - translation, axis=-1)
     dr = rotation_angles_deg(np.swapaxes(sent, -1, -2) @ rotation)
     return np.asarray((dt <= 0.5 * TOLERANCE_MM) & (dr <= 0.5 * TOLERANCE_DEG))
 
-
-def _rotations_z(angle_rad: FloatArray) -> FloatArray:
-    """`rot_z` of each angle, (B, 3, 3)."""
-    c, s = np.cos(angle_rad), np.sin(angle_rad)
-    out = np.zeros((len(angle_rad), 3, 3))
-    out[:, 0, 0], out[:, 0, 1], out[:, 1, 0], out[:, 1, 1], out[:, 2, 2] = c, -s, s, c, 1.0
-    return out
-
-
-def _rotations_y(angle_rad: FloatArray) -> FloatArray:
-    """`rot_y` of each angle, (B, 3, 3)."""
-    c, s = np.cos(angle_rad), np.sin(angle_rad)
-    out = np.zeros((len(angle_rad), 3, 3))
-    out[:, 0, 0], out[:, 0, 2], out[:, 1, 1], out[:, 2, 0], out[:, 2, 2] = c, s, 1.0, -s, c
-    return out
