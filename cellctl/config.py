@@ -255,6 +255,62 @@ class CalibrationConfig(_Model):
 class ToolConfig(_Model):
     #: hf: flange thickness between tool origin and plate (mm)
     flange_thickness: Annotated[float, Field(ge=0)] = 20.0
+    # --- closed loop (issue 12): tool markers ------------------------------------
+    #: balls on the flange or plate in the tool frame {R}, from the drawing (mm); None:
+    #: an open-loop cell, exactly as without closed loop
+    markers: MarkerModel | None = None
+    #: calibration refuses when the drawn layout, fitted at home, disagrees with the
+    #: T-rod's T_C_R0 by more than these (mm at the tool origin, degrees)
+    layout_tolerance_mm: Annotated[float, Field(gt=0)] = 0.5
+    layout_tolerance_deg: Annotated[float, Field(gt=0)] = 0.2
+
+
+class VerifyConfig(_Model):
+    """The closed loop (issue 12): the plate measured after the move, corrections, drift.
+
+    Used only by a cell with `[tool.markers]`; docs/config.md, docs/commissioning.md.
+    """
+
+    #: wait this long after DONE (PC clock) before frames count
+    settle_s: PositiveSeconds = 0.3
+    #: frames of one verification (and drift) window
+    frames: Annotated[int, Field(ge=3, le=1000)] = 50
+    #: speed of a corrective move (mm/s), slow
+    speed: Annotated[float, Field(gt=0, le=2000)] = 10.0
+    #: a correction larger than these (plate centre, mm; angle, deg) is fault 14
+    max_correction_mm: Annotated[float, Field(gt=0)] = 5.0
+    max_correction_deg: Annotated[float, Field(gt=0)] = 1.0
+    max_corrections: Annotated[int, Field(ge=0, le=10)] = 2
+    #: cell defaults of the position tolerance (a recipe may override them)
+    position_tolerance_mm: Annotated[float, Field(gt=0)] = 0.5
+    position_tolerance_deg: Annotated[float, Field(gt=0)] = 0.15
+    #: the robot's repeatability, per-axis standard deviation at the tool (mm): part of
+    #: the drift check's noise (an ISO 9283 RP on a datasheet is about 3.6 of these)
+    repeatability_mm: Annotated[float, Field(ge=0)] = 0.03
+
+    @model_validator(mode="after")
+    def _room_to_correct(self) -> VerifyConfig:
+        _check_tolerance("", self.position_tolerance_mm, self.position_tolerance_deg, self)
+        return self
+
+    def tolerance_for(self, recipe: Recipe) -> tuple[float, float]:
+        """(mm, deg) position tolerance of `recipe`: its own where set, else the cell's."""
+        mm = recipe.position_tolerance_mm
+        deg = recipe.position_tolerance_deg
+        return (self.position_tolerance_mm if mm is None else mm,
+                self.position_tolerance_deg if deg is None else deg)  # fmt: skip
+
+
+def _check_tolerance(where: str, mm: float | None, deg: float | None,
+                     verify: VerifyConfig) -> None:  # fmt: skip
+    """A tolerance must be below the largest correction, else no correction could run."""
+    where = f"{where}: " if where else ""
+    if mm is not None and not mm < verify.max_correction_mm:
+        raise ValueError(f"{where}position_tolerance_mm ({mm}) must be below "
+                         f"verify.max_correction_mm ({verify.max_correction_mm})")
+    if deg is not None and not deg < verify.max_correction_deg:
+        raise ValueError(f"{where}position_tolerance_deg ({deg}) must be below "
+                         f"verify.max_correction_deg ({verify.max_correction_deg})")
 
 
 class Limits(_Model):
@@ -293,6 +349,9 @@ class Recipe(_Model):
     offset_x: float = 0.0
     offset_y: float = 0.0
     yaw_deg: Annotated[float, Field(ge=-180, le=180)] = 0.0
+    #: closed loop: this recipe's position tolerance (mm, deg); None: verify's defaults
+    position_tolerance_mm: Annotated[float, Field(gt=0)] | None = None
+    position_tolerance_deg: Annotated[float, Field(gt=0)] | None = None
 
 
 class RecordingConfig(_Model):
@@ -355,6 +414,7 @@ class CellConfig(_Model):
     tool: ToolConfig = ToolConfig()
     limits: Limits = Limits()
     recording: RecordingConfig = RecordingConfig()
+    verify: VerifyConfig = VerifyConfig()
     recipes: dict[int, Recipe] = Field(default_factory=dict)
     _source: ConfigSource | None = PrivateAttr(None)
 
@@ -381,9 +441,43 @@ class CellConfig(_Model):
                 for r in self.recipes.values()
                 if set(r.markers.labels) != {"A", "B", "C"}
             ]
+        problems += self._closed_loop_problems()
         if problems:
             raise ValueError("; ".join(problems))
         return self
+
+    def _closed_loop_problems(self) -> list[str]:
+        """The tool layout must be scalene and spread; recipe tolerances below the
+        largest correction (issue 12)."""
+        problems = []
+        for r in self.recipes.values():
+            try:
+                _check_tolerance(f"recipe {r.code}", r.position_tolerance_mm,
+                                 r.position_tolerance_deg, self.verify)  # fmt: skip
+            except ValueError as err:
+                problems.append(str(err))
+        tool = self.tool.markers
+        if tool is None:
+            return problems
+        ratio = spread_ratio(tool.points())
+        if ratio < self.solver.collinear_ratio:
+            problems.append(f"tool.markers: markers are nearly collinear (spread ratio "
+                            f"{ratio:.3f} < solver.collinear_ratio {self.solver.collinear_ratio})")
+        tol = self.solver.labelling_tolerance()
+        symmetries = layout_symmetries(tool, tol)
+        if symmetries:
+            swaps = "; ".join(relabelling_text(s) for s in symmetries)
+            problems.append(
+                f"tool.markers: the tool layout must be scalene ({swaps} keeps every distance "
+                f"within {tol:.1f} mm): the tool is labelled by distances alone, in any "
+                "orientation; make every pairwise distance differ by more than that"
+            )
+        return problems
+
+    @property
+    def closed_loop(self) -> bool:
+        """True when the cell has tool markers: it verifies, corrects and checks drift."""
+        return self.tool.markers is not None
 
     def recipe(self, code: int) -> Recipe | None:
         return self.recipes.get(code)
@@ -413,7 +507,10 @@ class CellConfig(_Model):
 
     def recipes_json(self) -> str:
         """The recipe table as loaded, canonical JSON: equal tables from TOML or CSV agree."""
-        return _canonical({str(c): r.model_dump(mode="json") for c, r in self.recipes.items()})
+        # exclude_none: an unset optional key (position_tolerance_*) leaves the hash of a
+        # table as it was before the key existed
+        return _canonical({str(c): r.model_dump(mode="json", exclude_none=True)
+                           for c, r in self.recipes.items()})
 
     @property
     def recipes_sha256(self) -> str:

@@ -26,6 +26,8 @@ class FaultCode(IntEnum):
     UNKNOWN_RECIPE = 11
     CALIBRATION_INVALID = 12
     ROBOT_NOT_READY = 13
+    POSITION_NOT_REACHED = 14
+    CALIBRATION_DRIFT = 15
     INTERNAL = 99
 
 
@@ -62,3 +64,16 @@ class NotCalibrated(CellFault):
 
 class UnknownRecipe(CellFault):
     code = FaultCode.UNKNOWN_RECIPE
+
+
+class PositionNotReached(CellFault):
+    """The plate is outside its tolerance after the allowed corrections, or a correction
+    would be larger than `verify.max_correction_mm` / `_deg`."""
+
+    code = FaultCode.POSITION_NOT_REACHED
+
+
+class CalibrationDrift(CellFault):
+    """The tool markers at home disagree with the calibration, confirmed by a second look."""
+
+    code = FaultCode.CALIBRATION_DRIFT

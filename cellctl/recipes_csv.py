@@ -18,6 +18,7 @@ from typing import Any
 #: CSV columns besides the marker columns LABEL_x, LABEL_y, LABEL_z
 CSV_COLUMNS = (
     "code", "name", "height", "plate_thickness", "tolerance", "offset_x", "offset_y", "yaw_deg",
+    "position_tolerance_mm", "position_tolerance_deg",
 )  # fmt: skip
 CSV_REQUIRED = ("code", "name", "height", "plate_thickness")
 _MARKER_COLUMN = re.compile(r"^([A-Za-z][A-Za-z0-9]{0,15})_([xyzXYZ])$")

@@ -40,8 +40,10 @@ __all__ = [
     "Labelled",
     "Measurement",
     "SolutionOutOfLimits",
+    "ToolAtHome",
     "calibrate",
     "check_limits",
+    "check_tool_layout",
     "cross_point_errors",
     "label_frame",
     "measure",
@@ -76,9 +78,13 @@ def _role_order(labels: tuple[str, ...], method: Method) -> list[int] | None:
 
 
 def model_hash(cfg: CellConfig) -> str:
-    """sha256 of the rod model and solver method: a calibration names what it was fit with."""
+    """sha256 of the rod model, solver method and tool layout (when the cell has one): a
+    calibration names what it was fit with. A cell without tool markers hashes as before."""
     rod = cfg.calibration.rod.markers
-    doc = {"method": cfg.solver.method, "markers": [[k, *v] for k, v in rod.items()]}
+    doc: dict[str, Any] = {"method": cfg.solver.method,
+                           "markers": [[k, *v] for k, v in rod.items()]}  # fmt: skip
+    if cfg.tool.markers is not None:
+        doc["tool"] = [[k, *v] for k, v in cfg.tool.markers.markers.items()]
     return hashlib.sha256(json.dumps(doc, separators=(",", ":")).encode()).hexdigest()
 
 
@@ -231,10 +237,16 @@ class Calibration:
     created: str
     #: `model_hash(cfg)`: the rod model and solver method it was fit with
     model_hash: str
+    #: the tool markers at home (a cell with `[tool.markers]`), else None
+    tool: ToolAtHome | None = None
 
     def to_dict(self) -> dict[str, Any]:
-        """JSON-safe; `Calibration.from_dict(c.to_dict())` gives it back exactly."""
-        return {
+        """JSON-safe; `Calibration.from_dict(c.to_dict())` gives it back exactly.
+
+        `tool` is present only with tool markers, so an open-loop cell's file is as before.
+        """
+        extra = {} if self.tool is None else {"tool": self.tool.to_dict()}
+        return extra | {
             "version": CALIBRATION_VERSION,
             "T_C_R0": self.T_C_R0.to_list(),
             "residuals_mm": dict(self.residuals_mm),
@@ -251,7 +263,7 @@ class Calibration:
         if not isinstance(d, Mapping):
             raise CalibrationInvalid(f"calibration: expected an object, got {type(d).__name__}")
         keys = set(cls.__dataclass_fields__) | {"version"}
-        missing = sorted(keys - set(d))
+        missing = sorted(keys - set(d) - {"tool"})
         unknown = sorted(set(d) - keys)
         if missing or unknown:
             raise CalibrationInvalid(f"calibration: missing keys {missing}, unknown keys {unknown}")
@@ -283,21 +295,27 @@ class Calibration:
             mean_markers=markers,
             created=created,
             model_hash=digest,
+            tool=None if d.get("tool") is None else ToolAtHome.from_dict(d["tool"]),
         )
 
     def check_matches(self, cfg: CellConfig) -> None:
-        """Raise CalibrationInvalid when it was taken with another rod model or method."""
+        """Raise CalibrationInvalid when it was taken with another rod model, method or
+        tool layout (a file from before the cell had tool markers among them)."""
         expected = model_hash(cfg)
-        if self.model_hash != expected:
+        if self.model_hash != expected or (self.tool is None) != (cfg.tool.markers is None):
             raise CalibrationInvalid(
-                "calibration was taken with a different rod model or solver method "
-                f"(model_hash {self.model_hash[:12]}..., config gives {expected[:12]}...); "
+                "calibration was taken with a different rod model or solver method, or "
+                f"without this tool marker layout (model_hash {self.model_hash[:12]}..., "
+                f"config gives {expected[:12]}...); "
                 "recalibrate"
             )
 
 
 def calibrate(frames: Sequence[ArrayLike], cfg: CellConfig) -> Calibration:
-    """Measure T_C_R0 from frames of the T-rod at home; raises CalibrationInvalid."""
+    """Measure T_C_R0 from frames of the T-rod at home; raises CalibrationInvalid.
+
+    A cell with tool markers also checks their drawn layout at home (`check_tool_layout`).
+    """
     try:
         m = measure(frames, cfg.calibration.rod, cfg.solver)
     except MarkersInvalid as err:
@@ -307,7 +325,9 @@ def calibrate(frames: Sequence[ArrayLike], cfg: CellConfig) -> Calibration:
             f"calibration RMS residual {m.rms_mm:.3f} mm exceeds calibration.max_rms_mm "
             f"{cfg.calibration.max_rms_mm}"
         )
+    tool = None if cfg.tool.markers is None else check_tool_layout(frames, m.pose, cfg)
     return Calibration(
+        tool=tool,
         T_C_R0=m.pose,
         residuals_mm=m.residuals_mm,
         rms_mm=m.rms_mm,
@@ -316,6 +336,91 @@ def calibrate(frames: Sequence[ArrayLike], cfg: CellConfig) -> Calibration:
         created=datetime.now(UTC).isoformat(timespec="seconds"),
         model_hash=model_hash(cfg),
     )
+
+
+# --- the tool markers at calibration (closed loop, issue 12) ----------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class ToolAtHome:
+    """The drawn tool layout fitted at home in the calibration window.
+
+    `home` is the reference of the drift check at home. The closed loop always uses
+    the drawn layout, never one measured here: a layout measured through T_C_R0 would
+    carry the calibration's error into every cycle (docs/solver.md).
+    """
+
+    #: T_C_R at home as the tool markers show it
+    home: Transform
+    #: T_C_R0^-1 home: how far the drawn layout disagrees with the rod (mm, degrees)
+    offset_mm: float
+    offset_deg: float
+    residuals_mm: dict[str, float]
+    rms_mm: float
+    frames_used: int
+    mean_markers: dict[str, tuple[float, float, float]]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "home": self.home.to_list(),
+            "offset_mm": self.offset_mm,
+            "offset_deg": self.offset_deg,
+            "residuals_mm": dict(self.residuals_mm),
+            "rms_mm": self.rms_mm,
+            "frames_used": self.frames_used,
+            "mean_markers": {k: list(v) for k, v in self.mean_markers.items()},
+        }
+
+    @classmethod
+    def from_dict(cls, d: Any) -> ToolAtHome:
+        """Validate the calibration's `tool` object; raises CalibrationInvalid naming `tool.key`."""
+        keys = set(cls.__dataclass_fields__)
+        if not isinstance(d, Mapping) or set(d) != keys:
+            got = sorted(d) if isinstance(d, Mapping) else type(d).__name__
+            raise _bad("tool", f"expected an object with keys {sorted(keys)}, got {got}")
+        try:
+            numbers = {k: _number(d[k], k) for k in ("offset_mm", "offset_deg", "rms_mm")}
+            if min(numbers.values()) < 0:
+                raise _bad("offset_mm", "offsets and rms must not be negative")
+            frames = d["frames_used"]
+            if isinstance(frames, bool) or not isinstance(frames, int) or frames < 1:
+                raise _bad("frames_used", f"expected a positive integer, got {frames!r}")
+            return cls(home=_transform_from(d, "home"),
+                       residuals_mm=_labelled_numbers(d, "residuals_mm", 1),
+                       frames_used=frames, mean_markers=_labelled_numbers(d, "mean_markers", 3),
+                       **numbers)  # fmt: skip
+        except CalibrationInvalid as err:
+            where = err.reason.replace("calibration ", "calibration tool.", 1)
+            raise CalibrationInvalid(where) from None
+
+
+def check_tool_layout(frames: Sequence[ArrayLike], T_C_R0: Transform,
+                      cfg: CellConfig) -> ToolAtHome:  # fmt: skip
+    """Fit the drawn `[tool.markers]` in the calibration frames and compare with T_C_R0.
+
+    Refuses (CalibrationInvalid) markers that cannot be labelled or fitted, and a
+    layout whose pose at home is off the rod's by more than `tool.layout_tolerance_mm`
+    (at the tool origin) or `tool.layout_tolerance_deg`: a drawing that does not match
+    the tool, a marker bent or moved, a rod not seated.
+    """
+    layout = cfg.tool.markers
+    if layout is None:
+        raise ValueError("check_tool_layout needs [tool.markers]")
+    try:
+        m = measure(frames, layout, cfg.solver)
+    except MarkersInvalid as err:
+        raise CalibrationInvalid(f"calibration tool markers: {err.reason}") from None
+    offset_mm, offset_deg = T_C_R0.distance_to(m.pose)
+    tool = cfg.tool
+    if offset_mm > tool.layout_tolerance_mm or offset_deg > tool.layout_tolerance_deg:
+        raise CalibrationInvalid(
+            f"calibration tool markers: the drawn layout at home is {offset_mm:.2f} mm / "
+            f"{offset_deg:.3f} deg off the T-rod's frame (tool.layout_tolerance_mm "
+            f"{tool.layout_tolerance_mm} / _deg {tool.layout_tolerance_deg}): check the "
+            "[tool.markers] drawing against the tool and the rod's seat"
+        )
+    return ToolAtHome(m.pose, offset_mm, offset_deg, m.residuals_mm, m.rms_mm, m.frames_used,
+                      m.mean_markers)  # fmt: skip
 
 
 # --- cycles -----------------------------------------------------------------------

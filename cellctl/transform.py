@@ -218,3 +218,43 @@ class Transform:
     def __repr__(self) -> str:
         x, y, z, o, a, t = self.to_oat()
         return f"Transform(TRANS({x:.3f}, {y:.3f}, {z:.3f}, {o:.3f}, {a:.3f}, {t:.3f}))"
+
+
+# --- rotation vectors (axis times angle), batched: the closed loop's small errors ---------
+
+
+def rotation_vectors(rotation: ArrayLike) -> FloatArray:
+    """Rotation vectors (axis * angle, radians) of rotations (..., 3, 3), shape (..., 3).
+
+    The log map; accurate near 0 (atan2 angle, sin-normalised axis). Near 180 degrees
+    the axis comes from the symmetric part; closed-loop errors are far from there.
+    """
+    r = np.asarray(rotation, dtype=float)
+    vee = np.stack([r[..., 2, 1] - r[..., 1, 2], r[..., 0, 2] - r[..., 2, 0],
+                    r[..., 1, 0] - r[..., 0, 1]], axis=-1)  # fmt: skip
+    sin2 = np.linalg.norm(vee, axis=-1)  # 2 sin(angle)
+    angle = np.arctan2(sin2, r[..., 0, 0] + r[..., 1, 1] + r[..., 2, 2] - 1.0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        scale = np.where(sin2 > 1e-12, angle / sin2, 0.5)
+    out = vee * scale[..., None]
+    near_pi = np.pi - angle < 1e-6
+    if np.any(near_pi):
+        sym = (r + np.eye(3)) / 2.0
+        col = np.take_along_axis(sym, np.argmax(np.linalg.norm(sym, axis=-2), axis=-1)[
+            ..., None, None].repeat(3, axis=-2), axis=-1)[..., 0]
+        axis = col / np.linalg.norm(col, axis=-1, keepdims=True)
+        out = np.where(near_pi[..., None], axis * angle[..., None], out)
+    return np.asarray(out)
+
+
+def rotations_from_vectors(vectors: ArrayLike) -> FloatArray:
+    """Rotations (..., 3, 3) of rotation vectors (..., 3) in radians (Rodrigues, the exp map)."""
+    v = np.asarray(vectors, dtype=float)
+    angle = np.linalg.norm(v, axis=-1)
+    k = np.zeros((*v.shape[:-1], 3, 3))
+    k[..., 0, 1], k[..., 0, 2], k[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
+    k[..., 1, 0], k[..., 2, 0], k[..., 2, 1] = v[..., 2], -v[..., 1], v[..., 0]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        a = np.where(angle > 1e-12, np.sin(angle) / angle, 1.0)
+        b = np.where(angle > 1e-12, (1.0 - np.cos(angle)) / angle**2, 0.5)
+    return np.asarray(np.eye(3) + a[..., None, None] * k + b[..., None, None] * (k @ k))
