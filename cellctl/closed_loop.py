@@ -238,7 +238,7 @@ class DriftModel:
         if frames < 1 or reference_frames < 1 or sigma_mm <= 0:
             raise ValueError("frames and reference_frames must be >= 1, sigma_mm > 0")
         noise = sigma_mm**2 * (1.0 / frames + 1.0 / reference_frames)
-        cov: FloatArray = noise * np.linalg.inv(pose_information(layout))
+        cov = np.asarray(noise * np.linalg.inv(pose_information(layout)), dtype=np.float64)
         cov[:3, :3] += 2.0 * repeatability_mm**2 * np.eye(3)
         return cls(cov, chi2_quantile_even(DRIFT_FALSE_ALARM), chi2_quantile_even(
             DRIFT_FALSE_WARNING))  # fmt: skip

@@ -270,9 +270,11 @@ def add_cli(parser: argparse.ArgumentParser) -> None:
 
 def _scene_from_args(args: argparse.Namespace) -> Scene:
     rod, valve = CalibrationConfig().rod, DEFAULT_VALVE
+    tool = None
     if args.config:
         cfg = load_config(args.config)
         rod = cfg.calibration.rod
+        tool = cfg.tool.markers  # shown at home: this process cannot see a robot move
         if args.recipe is not None:
             recipe = cfg.recipe(args.recipe)
             if recipe is None:
@@ -288,6 +290,7 @@ def _scene_from_args(args: argparse.Namespace) -> Scene:
         dropout=args.dropout,
         rod_visible=args.rod,
         valve_visible=not args.no_valve,
+        tool=tool,
     )
     scene.place_casting(np.random.default_rng(args.seed))
     return scene
@@ -328,6 +331,7 @@ async def _serve_cli(sim: StreamSim, duration: float) -> None:
         T_C_V=scene.T_C_V.to_list(),
         rod_visible=scene.rod_visible,
         valve_visible=scene.valve_visible,
+        tool_markers=scene.tool is not None and scene.tool_visible,
     )
     try:
         with contextlib.suppress(TimeoutError):

@@ -20,7 +20,7 @@ import os
 import signal
 import time
 import tty
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from enum import StrEnum
 
 import numpy as np
@@ -28,7 +28,13 @@ import structlog
 
 from cellctl.io.lines import LineLink, TcpLineLink, open_fd, open_serial
 from cellctl.io.robot import format_number
-from cellctl.transform import FloatArray, Transform, rotation_angle_deg
+from cellctl.transform import (
+    FloatArray,
+    Transform,
+    rotation_angle_deg,
+    rotation_vectors,
+    rotations_from_vectors,
+)
 
 log = structlog.get_logger()
 
@@ -45,6 +51,61 @@ class SimFault(StrEnum):
     MUTE_PING = "mute_ping"  #: stop answering PING (until clear())
 
 
+@dataclass(frozen=True)
+class RobotErrorModel:
+    """An honest robot: told `HOME + TRANS(T)` it goes to `T E(T)`, plus repeatability noise.
+
+    `E(T)` is a smooth systematic error in the tool frame (an absolute-accuracy error:
+    kinematic parameters, compliance), a seeded random field over the pose:
+    `v(q) = sum_k a_k (sin(w_k . q + phi_k) - sin(phi_k))` with `q = (t mm, rotation
+    vector * length_mm)`, `w_k ~ N(0, 1/length_mm^2)`, squashed by `tanh` so that
+    `|translation| < max_mm` and `angle < max_deg` everywhere, exactly 0 at home (the
+    calibration's home is where the robot really is) and growing over some hundreds of
+    mm of reach. Repeatability: each motion's end point gets per-axis Gaussian noise
+    `repeatability_mm` at the tool origin (a robot's angular repeatability, thousandths
+    of a degree, is left out). DONE still says "reached": the robot does not know.
+    """
+
+    seed: int = 0
+    max_mm: float = 2.0
+    max_deg: float = 0.5
+    repeatability_mm: float = 0.03
+    #: the reach over which the error decorrelates (mm; rotations count length_mm per rad)
+    length_mm: float = 400.0
+    terms: int = 8
+    _w: FloatArray = field(init=False, repr=False, compare=False)
+    _phi: FloatArray = field(init=False, repr=False, compare=False)
+    _a: FloatArray = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        if min(self.max_mm, self.max_deg, self.length_mm) <= 0 or self.repeatability_mm < 0:
+            raise ValueError("max_mm, max_deg, length_mm must be > 0, repeatability_mm >= 0")
+        rng = np.random.default_rng([self.seed, 12])
+        object.__setattr__(self, "_w", rng.normal(0.0, 1.0 / self.length_mm, (self.terms, 6)))
+        object.__setattr__(self, "_phi", rng.uniform(-math.pi, math.pi, self.terms))
+        object.__setattr__(self, "_a", rng.normal(0.0, 1.0 / math.sqrt(self.terms),
+                                                  (2, self.terms, 3)))  # fmt: skip
+
+    def _field(self, commanded: Transform) -> tuple[FloatArray, FloatArray]:
+        q = np.concatenate([commanded.translation,
+                            rotation_vectors(commanded.rotation) * self.length_mm])  # fmt: skip
+        s = np.sin(self._w @ q + self._phi) - np.sin(self._phi)
+        v = np.einsum("k,ckj->cj", s, self._a)
+        norm = np.linalg.norm(v, axis=1, keepdims=True)
+        squash = np.where(norm > 1e-12, np.tanh(norm) / np.maximum(norm, 1e-12), 1.0)
+        return v[0] * squash[0] * self.max_mm, v[1] * squash[1] * math.radians(self.max_deg)
+
+    def systematic(self, commanded: Transform) -> Transform:
+        """E(T): the tool's error in the commanded tool frame (identity at home)."""
+        t, rotvec = self._field(commanded)
+        return Transform(rotations_from_vectors(rotvec), t)
+
+    def reached(self, commanded: Transform, rng: np.random.Generator) -> Transform:
+        """Where the tool really goes: `T E(T)`, then the repeatability noise."""
+        noise = Transform(np.eye(3), rng.normal(0.0, self.repeatability_mm, 3))
+        return commanded @ self.systematic(commanded) @ noise
+
+
 @dataclass
 class _Motion:
     seq: int
@@ -54,11 +115,18 @@ class _Motion:
     t0: float
     duration: float  #: math.inf when hung
     task: asyncio.Task[None] | None
+    #: what the robot believes (the commanded path); start/target are where it really is
+    believed_start: Transform
+    believed_target: Transform
+
+    def _fraction(self, now: float) -> float:
+        return 1.0 if self.duration <= 0 else min(1.0, (now - self.t0) / self.duration)
 
     def pose_at(self, now: float) -> Transform:
-        if self.duration <= 0:
-            return self.target
-        return interpolate(self.start, self.target, min(1.0, (now - self.t0) / self.duration))
+        return interpolate(self.start, self.target, self._fraction(now))
+
+    def believed_at(self, now: float) -> Transform:
+        return interpolate(self.believed_start, self.believed_target, self._fraction(now))
 
 
 def _rotation_power(r: FloatArray, f: float) -> FloatArray:
@@ -112,7 +180,9 @@ class RobotSim:
         port: int = 0,
         speed_scale: float = 1.0,
         home_speed: float = 100.0,
+        error: RobotErrorModel | None = None,
     ) -> None:
+        """`error`: an honest robot (RobotErrorModel); None: a perfect one, as before."""
         if speed_scale <= 0 or home_speed <= 0:
             raise ValueError("speed_scale and home_speed must be > 0")
         self.host = host
@@ -121,7 +191,10 @@ class RobotSim:
         self.home_speed = home_speed
         self.received: list[tuple[float, str]] = []
         self.sent: list[tuple[float, str]] = []
+        self.error = error
+        self._error_rng = np.random.default_rng([error.seed, 13] if error else 0)
         self._pose = Transform.identity()
+        self._believed = Transform.identity()
         self._motion: _Motion | None = None
         self._sessions: set[_Session] = set()
         self._server: asyncio.Server | None = None
@@ -170,10 +243,18 @@ class RobotSim:
 
     @property
     def pose(self) -> Transform:
-        """The tool pose now, relative to home (interpolated while moving)."""
+        """Where the tool really is now, relative to home (interpolated while moving)."""
         if self._motion is not None:
             return self._motion.pose_at(time.monotonic())
         return self._pose
+
+    @property
+    def believed_pose(self) -> Transform:
+        """Where the robot believes the tool is (what WHERE answers): the commanded path.
+        Equal to `pose` without an error model."""
+        if self._motion is not None:
+            return self._motion.believed_at(time.monotonic())
+        return self._believed
 
     @property
     def moving(self) -> bool:
@@ -244,7 +325,8 @@ class RobotSim:
             if not self._mute_ping:
                 session.send(f"PONG {seq}")
         elif verb == "WHERE":
-            session.send(f"POSE {seq} " + " ".join(format_number(v) for v in self.pose.to_oat()))
+            pose = self.believed_pose.to_oat()
+            session.send(f"POSE {seq} " + " ".join(format_number(v) for v in pose))
         elif verb == "STOP":
             self._halt()
             session.send(f"ACK {seq}")
@@ -275,20 +357,23 @@ class RobotSim:
             session.send(f"ERR {seq} {ERR_BUSY} busy with motion {self._motion.seq}")
             return
         session.send(f"ACK {seq}")
-        start = self.pose
+        start, believed = self.pose, self.believed_pose
+        reached = target if self.error is None else self.error.reached(target, self._error_rng)
         now = time.monotonic()
         if self._hang:
             self._hang = False
-            self._motion = _Motion(seq, session, start, target, now, math.inf, None)
+            self._motion = _Motion(seq, session, start, reached, now, math.inf, None, believed,
+                                   target)  # fmt: skip
             return
-        duration = start.distance_to(target)[0] / speed / self.speed_scale
-        motion = _Motion(seq, session, start, target, now, duration, None)
+        duration = believed.distance_to(target)[0] / speed / self.speed_scale
+        motion = _Motion(seq, session, start, reached, now, duration, None, believed, target)
         motion.task = asyncio.get_running_loop().create_task(self._run(motion))
         self._motion = motion
 
     async def _run(self, motion: _Motion) -> None:
         await asyncio.sleep(motion.duration)
         self._pose = motion.target
+        self._believed = motion.believed_target
         self._motion = None
         motion.session.send(f"DONE {motion.seq}")
 
@@ -296,7 +381,9 @@ class RobotSim:
         motion, self._motion = self._motion, None
         if motion is None:
             return
-        self._pose = motion.pose_at(time.monotonic())
+        now = time.monotonic()
+        self._pose = motion.pose_at(now)
+        self._believed = motion.believed_at(now)
         if motion.task is not None:
             motion.task.cancel()
 

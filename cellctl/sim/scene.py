@@ -10,6 +10,7 @@ home 500 mm above the casting area and 300 mm aside, tool z up; 0.4 mm noise.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -50,20 +51,39 @@ class Scene:
     #: the casting's origin stays within +/- this of {C}'s origin in x and y (mm)
     area_half_width: float = 150.0
     max_tilt_deg: float = 5.0
+    #: the tool markers as they really are on the flange, in {R} (a cell with
+    #: `[tool.markers]`: the drawn layout, or one off it to test the calibration check)
+    tool: MarkerModel | None = None
+    tool_visible: bool = True
+    #: where the tool really is, read at every frame (e.g. `lambda: robot_sim.pose`):
+    #: the rod and tool markers follow the simulated robot; None: `T_R0_R` as set
+    follow: Callable[[], Transform] | None = None
+
+    def tool_pose(self) -> Transform:
+        """T_C_R now: the flange where the robot really is."""
+        return self.T_C_R0 @ (self.T_R0_R if self.follow is None else self.follow())
 
     def rod_points(self) -> FloatArray:
         """Noise-free rod markers in {C}, model order."""
-        return (self.T_C_R0 @ self.T_R0_R).apply(self.rod.points())
+        return self.tool_pose().apply(self.rod.points())
+
+    def tool_points(self) -> FloatArray:
+        """Noise-free tool markers in {C}, model order (none without a tool layout)."""
+        if self.tool is None:
+            return np.empty((0, 3))
+        return self.tool_pose().apply(self.tool.points())
 
     def valve_points(self) -> FloatArray:
         """Noise-free valve markers in {C}, model order."""
         return self.T_C_V.apply(self.valve.points())
 
     def true_points(self) -> FloatArray:
-        """Noise-free visible markers (rod first, then valve), shape (N, 3)."""
+        """Noise-free visible markers (rod first, then tool, then valve), shape (N, 3)."""
         parts = [np.empty((0, 3))]
         if self.rod_visible:
             parts.append(self.rod_points())
+        if self.tool_visible:
+            parts.append(self.tool_points())
         if self.valve_visible:
             parts.append(self.valve_points())
         return np.concatenate(parts)
