@@ -36,7 +36,8 @@ from cellctl.transform import Transform
 TOOL = {"T1": [-120.0, -40.0, 50.0], "T2": [130.0, -25.0, 50.0], "T3": [15.0, 110.0, 50.0],
         "T4": [-40.0, 45.0, 110.0]}  # fmt: skip
 RECIPE = {"code": 7, "name": "DN200", "height": 290.0, "plate_thickness": 20.0,
-          "markers": {"A": [-160.0, 0.0, 0.0], "B": [160.0, 0.0, 0.0], "C": [0.0, 160.0, 0.0]}}  # fmt: skip
+          "markers": {"A": [-160.0, 0.0, 0.0], "B": [160.0, 0.0, 0.0],
+                      "C": [0.0, 160.0, 0.0]}}  # fmt: skip
 
 
 def config(tool: dict[str, Any] | None = TOOL, **sections: Any) -> CellConfig:
@@ -157,7 +158,7 @@ def test_a_tool_block_that_is_malformed_is_refused_naming_its_key() -> None:
     cfg = config()
     d = calibrate(calibration_frames(cfg, honest_scene(cfg)), cfg).to_dict()
     d["tool"]["frames_used"] = 0
-    with pytest.raises(CalibrationInvalid, match="calibration tool.frames_used"):
+    with pytest.raises(CalibrationInvalid, match=r"calibration tool\.frames_used"):
         Calibration.from_dict(d)
     d["tool"] = {"home": d["T_C_R0"]}
     with pytest.raises(CalibrationInvalid, match="calibration tool: expected an object"):
@@ -199,22 +200,30 @@ def truth_cycle(cfg: CellConfig, t_cr0_cal: Transform) -> tuple[Scene, Transform
     return scene, cmd
 
 
-@pytest.mark.parametrize("calibration_error", [Transform.identity(),
-                                               Transform.from_rpy(0.8, -0.6, 0.4, 0.1, -0.05, 0.08)])  # fmt: skip
-def test_noise_free_the_correction_cancels_a_known_robot_error(calibration_error: Transform
-                                                               ) -> None:  # fmt: skip
+CALIBRATION_ERROR = Transform.from_rpy(0.8, -0.6, 0.4, 0.1, -0.05, 0.08)
+
+
+@pytest.mark.parametrize(("calibration_error", "after_one", "after_two"), [
+    (Transform.identity(), 1e-9, 1e-9),
+    # a wrong T_C_R0 leaves a second-order residual: its rotation error times E
+    (CALIBRATION_ERROR, 0.03, 1e-3),
+])  # fmt: skip
+def test_noise_free_the_correction_cancels_a_known_robot_error(
+    calibration_error: Transform, after_one: float, after_two: float
+) -> None:
     cfg = config()
     recipe = cfg.recipes[7]
     robot_error = Transform.from_rpy(1.2, -0.9, 1.4, 0.2, -0.3, 0.25)  # E, in the tool frame
     scene, cmd = truth_cycle(cfg, Scene().T_C_R0 @ calibration_error)
-    seen_tool = scene.T_C_R0 @ cmd @ robot_error  # where the tool really went, in {C}
-    error = recipe_plate_error(seen_tool, scene.T_C_V, recipe, cfg.tool)
-    assert error.position_mm > 1.0  # open loop misses (robot and calibration)
-    corrected = corrective_motion(cmd, error, cfg.verify)
-    after = recipe_plate_error(scene.T_C_R0 @ corrected @ robot_error, scene.T_C_V, recipe,
-                               cfg.tool)  # fmt: skip
-    assert after.position_mm < 1e-9 and after.angle_deg < 1e-9
-    assert after.within(1e-6, 1e-6)
+    errors = []
+    for _ in range(3):
+        seen_tool = scene.T_C_R0 @ cmd @ robot_error  # where the tool really went, in {C}
+        errors.append(recipe_plate_error(seen_tool, scene.T_C_V, recipe, cfg.tool))
+        cmd = corrective_motion(cmd, errors[-1], cfg.verify)
+    assert errors[0].position_mm > 1.0  # open loop misses (robot and calibration)
+    assert errors[1].position_mm < after_one and errors[1].angle_deg < after_one
+    assert errors[2].position_mm < after_two and errors[2].angle_deg < after_two
+    assert errors[2].within(max(after_two, 1e-6), max(after_two, 1e-6))
 
 
 def test_a_smooth_pose_dependent_error_is_cancelled_to_hundredths_in_one_correction() -> None:
@@ -260,7 +269,7 @@ def test_a_correction_beyond_its_bounds_is_position_not_reached(error_motion: Tr
     if not refused:
         assert corrective_motion(Transform.identity(), error, cfg.verify) is not None
         return
-    with pytest.raises(PositionNotReached, match="exceeds verify.max_correction") as err:
+    with pytest.raises(PositionNotReached, match=r"exceeds verify\.max_correction") as err:
         corrective_motion(Transform.identity(), error, cfg.verify)
     assert err.value.code is FaultCode.POSITION_NOT_REACHED == 14
 
