@@ -273,7 +273,7 @@ class VerifyConfig(_Model):
 
     #: wait this long after DONE (PC clock) before frames count
     settle_s: PositiveSeconds = 0.3
-    #: frames of one verification (and drift) window
+    #: frames of one verification (and drift) window; 50 from bench/closed_loop.py
     frames: Annotated[int, Field(ge=3, le=1000)] = 50
     #: speed of a corrective move (mm/s), slow
     speed: Annotated[float, Field(gt=0, le=2000)] = 10.0
@@ -282,8 +282,8 @@ class VerifyConfig(_Model):
     max_correction_deg: Annotated[float, Field(gt=0)] = 1.0
     max_corrections: Annotated[int, Field(ge=0, le=10)] = 2
     #: cell defaults of the position tolerance (a recipe may override them)
-    position_tolerance_mm: Annotated[float, Field(gt=0)] = 0.5
-    position_tolerance_deg: Annotated[float, Field(gt=0)] = 0.15
+    position_tolerance_mm: Annotated[float, Field(gt=0)] = 0.6
+    position_tolerance_deg: Annotated[float, Field(gt=0)] = 0.2
     #: the robot's repeatability, per-axis standard deviation at the tool (mm): part of
     #: the drift check's noise (an ISO 9283 RP on a datasheet is about 3.6 of these)
     repeatability_mm: Annotated[float, Field(ge=0)] = 0.03
