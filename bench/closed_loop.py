@@ -182,7 +182,7 @@ def accuracy_table(rng: np.random.Generator, k: int, trials: int) -> None:
             figures = "".join(f"{a:9.2f} ;{b:6.3f}" for a, b in cols)
             print(f"{recipe.name:8}{sigma:6.1f}{figures}"
                   f"{floor[0]:9.2f} ;{floor[1]:6.3f}{ratio[0]:6.2f};{ratio[1]:4.2f}"
-                  f"   {100 * (1 - ok.mean()):5.2f} %  {p95(mm):5.2f} ;{p95(deg):6.3f}")  # fmt: skip
+                  f"   {100 * (1 - ok.mean()):5.2f} %  {p95(mm):5.2f} ;{p95(deg):6.3f}")
 
 
 def choose_window(rng: np.random.Generator, trials: int) -> int:
