@@ -30,7 +30,7 @@ from cellctl.registration import register_batch
 from cellctl.sim.robot import RobotErrorModel
 from cellctl.sim.scene import Scene
 from cellctl.solver import Calibration, calibrate, model_hash, solve_cycle, tool_target
-from cellctl.transform import Transform
+from cellctl.transform import Transform, rotation_vectors, rotations_from_vectors
 
 #: a scalene tool layout of about 250 mm, a fourth ball off the plane
 TOOL = {"T1": [-120.0, -40.0, 50.0], "T2": [130.0, -25.0, 50.0], "T3": [15.0, 110.0, 50.0],
@@ -329,3 +329,15 @@ def test_solve_cycle_still_works_with_a_closed_loop_calibration() -> None:
     sol = solve_cycle([scene.frame_points(np.random.default_rng(1))], cfg.recipes[7], cal, cfg)
     ideal = scene.T_C_R0.inverse() @ scene.T_C_V @ tool_target(cfg.recipes[7], cfg.tool)
     assert sol.motion.distance_to(ideal)[0] < 1e-6
+
+
+def test_rotation_vectors_round_trip_up_to_and_at_180_degrees() -> None:
+    rng = np.random.default_rng(2)
+    axes = rng.normal(size=(500, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    angles = np.concatenate([rng.uniform(0.0, math.pi - 1e-3, 496), [0.0, 1e-9, math.pi - 1e-8,
+                                                                     math.pi]])  # fmt: skip
+    r = rotations_from_vectors(axes * angles[:, None])
+    back = rotations_from_vectors(rotation_vectors(r))
+    assert np.abs(back - r).max() < 1e-7
+    assert np.allclose(np.linalg.norm(rotation_vectors(r), axis=1), angles, atol=1e-7)

@@ -31,7 +31,6 @@ from cellctl.io.robot import format_number
 from cellctl.transform import (
     FloatArray,
     Transform,
-    rotation_angle_deg,
     rotation_vectors,
     rotations_from_vectors,
 )
@@ -131,19 +130,7 @@ class _Motion:
 
 def _rotation_power(r: FloatArray, f: float) -> FloatArray:
     """`r ** f` for a rotation matrix (same axis, f times the angle)."""
-    angle = math.radians(rotation_angle_deg(r))
-    if angle < 1e-12:
-        return np.eye(3)
-    if math.pi - angle < 1e-6:
-        sym = r + np.eye(3)
-        axis = sym[:, int(np.argmax(np.linalg.norm(sym, axis=0)))]
-    else:
-        axis = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
-    axis = axis / np.linalg.norm(axis)
-    k = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
-    a = f * angle
-    result: FloatArray = np.eye(3) + math.sin(a) * k + (1.0 - math.cos(a)) * (k @ k)
-    return result
+    return rotations_from_vectors(f * rotation_vectors(r))
 
 
 def interpolate(a: Transform, b: Transform, f: float) -> Transform:
