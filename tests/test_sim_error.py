@@ -3,15 +3,17 @@ motion-capture simulator showing the tool markers where the simulated robot real
 
 from __future__ import annotations
 
+import argparse
 import asyncio
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from cellctl.config import MarkerModel
+from cellctl.config import MarkerModel, example_config_path
 from cellctl.io.mocap import parse_jsonl_frame
-from cellctl.sim.mocap import MocapSim
+from cellctl.sim.mocap import MocapSim, _scene_from_args, add_cli
 from cellctl.sim.robot import RobotErrorModel, RobotSim
 from cellctl.sim.scene import Scene
 from cellctl.transform import Transform
@@ -135,3 +137,19 @@ async def test_without_an_error_model_the_robot_is_where_it_was_told() -> None:
     finally:
         writer.close()
         await robot.stop()
+
+
+def test_the_mocap_cli_shows_the_configured_tool_markers_at_home(tmp_path: Path) -> None:
+    text = example_config_path().read_text()
+    text = text.replace("[limits]", "[tool.markers]\n" + "".join(
+        f"{k} = {list(v)}\n" for k, v in TOOL.markers.items()) + "\n[limits]")  # fmt: skip
+    path = tmp_path / "cell.toml"
+    path.write_text(text)
+    parser = argparse.ArgumentParser()
+    add_cli(parser)
+    scene = _scene_from_args(parser.parse_args(["--config", str(path), "--sigma", "0"]))
+    assert scene.tool == TOOL
+    points = scene.frame_points(np.random.default_rng(0))
+    assert points.shape == (3 + 4, 3)  # the default valve and the tool, no rod
+    tool_at_home = scene.T_C_R0.apply(TOOL.points())
+    assert np.linalg.norm(points[:, None] - tool_at_home[None], axis=2).min(axis=0).max() < 1e-9
