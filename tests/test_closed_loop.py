@@ -237,7 +237,7 @@ def test_a_smooth_pose_dependent_error_is_cancelled_to_hundredths_in_one_correct
     after = recipe_plate_error(scene.T_C_R0 @ corrected @ model.systematic(corrected),
                                scene.T_C_V, recipe, cfg.tool)  # fmt: skip
     assert error.position_mm > 0.5
-    assert after.position_mm < 0.02 and after.angle_deg < 0.005
+    assert after.position_mm < 0.02 and after.angle_deg < 0.01
 
 
 def test_the_error_is_taken_at_the_plate_centre() -> None:

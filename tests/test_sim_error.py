@@ -64,6 +64,10 @@ def test_the_error_is_smooth() -> None:
         near, here = model.systematic(step), model.systematic(pose)
         moved, turned = near.distance_to(here)
         assert moved < 0.03 and turned < 0.008
+    for yaw in (0.0, 90.0, 180.0):  # across the 180-degree seam of any angle convention
+        a = model.systematic(Transform.from_rpy(100.0, 200.0, -300.0, 0.0, 2.0, yaw - 0.05))
+        b = model.systematic(Transform.from_rpy(100.0, 200.0, -300.0, 0.0, 2.0, yaw + 0.05))
+        assert a.distance_to(b)[0] < 0.01
 
 
 def test_repeatability_is_noise_of_the_stated_size_about_the_systematic_error() -> None:

@@ -56,8 +56,8 @@ class RobotErrorModel:
 
     `E(T)` is a smooth systematic error in the tool frame (an absolute-accuracy error:
     kinematic parameters, compliance), a seeded random field over the pose:
-    `v(q) = sum_k a_k (sin(w_k . q + phi_k) - sin(phi_k))` with `q = (t mm, rotation
-    vector * length_mm)`, `w_k ~ N(0, 1/length_mm^2)`, squashed by `tanh` so that
+    `v(q) = sum_k a_k (sin(w_k . q + phi_k) - sin(phi_k))` with `q = (t mm, entries of
+    R - I times length_mm)`, `w_k ~ N(0, 1/length_mm^2)`, squashed by `tanh` so that
     `|translation| < max_mm` and `angle < max_deg` everywhere, exactly 0 at home (the
     calibration's home is where the robot really is) and growing over some hundreds of
     mm of reach. Repeatability: each motion's end point gets per-axis Gaussian noise
@@ -80,14 +80,16 @@ class RobotErrorModel:
         if min(self.max_mm, self.max_deg, self.length_mm) <= 0 or self.repeatability_mm < 0:
             raise ValueError("max_mm, max_deg, length_mm must be > 0, repeatability_mm >= 0")
         rng = np.random.default_rng([self.seed, 12])
-        object.__setattr__(self, "_w", rng.normal(0.0, 1.0 / self.length_mm, (self.terms, 6)))
+        object.__setattr__(self, "_w", rng.normal(0.0, 1.0 / self.length_mm, (self.terms, 12)))
         object.__setattr__(self, "_phi", rng.uniform(-math.pi, math.pi, self.terms))
         object.__setattr__(self, "_a", rng.normal(0.0, 1.0 / math.sqrt(self.terms),
                                                   (2, self.terms, 3)))  # fmt: skip
 
     def _field(self, commanded: Transform) -> tuple[FloatArray, FloatArray]:
+        # rotation as the matrix entries: smooth over all of SO(3) (a rotation vector
+        # flips at 180 degrees, and castings come at any yaw)
         q = np.concatenate([commanded.translation,
-                            rotation_vectors(commanded.rotation) * self.length_mm])  # fmt: skip
+                            (commanded.rotation - np.eye(3)).ravel() * self.length_mm])  # fmt: skip
         s = np.sin(self._w @ q + self._phi) - np.sin(self._phi)
         v = np.einsum("k,ckj->cj", s, self._a)
         norm = np.linalg.norm(v, axis=1, keepdims=True)
