@@ -235,7 +235,7 @@ class Calibration:
     mean_markers: dict[str, tuple[float, float, float]]
     #: ISO 8601 UTC time the calibration was computed
     created: str
-    #: `model_hash(cfg)`: the rod model and solver method it was fit with
+    #: `model_hash(cfg)`: the rod model and solver method (and tool layout) it was fit with
     model_hash: str
     #: the tool markers at home (a cell with `[tool.markers]`), else None
     tool: ToolAtHome | None = None
@@ -246,7 +246,7 @@ class Calibration:
         `tool` is present only with tool markers, so an open-loop cell's file is as before.
         """
         extra = {} if self.tool is None else {"tool": self.tool.to_dict()}
-        return extra | {
+        return extra | {  # tool first: the rest in the order files always had
             "version": CALIBRATION_VERSION,
             "T_C_R0": self.T_C_R0.to_list(),
             "residuals_mm": dict(self.residuals_mm),
@@ -295,7 +295,7 @@ class Calibration:
             mean_markers=markers,
             created=created,
             model_hash=digest,
-            tool=None if d.get("tool") is None else ToolAtHome.from_dict(d["tool"]),
+            tool=ToolAtHome.from_dict(d["tool"]) if "tool" in d else None,
         )
 
     def check_matches(self, cfg: CellConfig) -> None:
@@ -327,7 +327,6 @@ def calibrate(frames: Sequence[ArrayLike], cfg: CellConfig) -> Calibration:
         )
     tool = None if cfg.tool.markers is None else check_tool_layout(frames, m.pose, cfg)
     return Calibration(
-        tool=tool,
         T_C_R0=m.pose,
         residuals_mm=m.residuals_mm,
         rms_mm=m.rms_mm,
@@ -335,6 +334,7 @@ def calibrate(frames: Sequence[ArrayLike], cfg: CellConfig) -> Calibration:
         mean_markers=m.mean_markers,
         created=datetime.now(UTC).isoformat(timespec="seconds"),
         model_hash=model_hash(cfg),
+        tool=tool,
     )
 
 
