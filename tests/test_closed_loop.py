@@ -179,7 +179,9 @@ def test_an_older_calibration_file_reads_as_mismatched_never_a_crash(tmp_path: P
     open_loop, closed = config(tool=None), config()
     scene = honest_scene(closed)
     path = tmp_path / "calibration.json"
-    save_calibration(calibrate(calibration_frames(open_loop, scene), open_loop), path)
+    old_style = calibrate(calibration_frames(open_loop, scene), open_loop)
+    assert old_style.tool is None and "tool" not in old_style.to_dict()  # a file as before
+    save_calibration(old_style, path)
     assert load_calibration(path, open_loop)[0] is not None
     cal, reason = load_calibration(path, closed)
     assert cal is None and "mismatched" in reason and "tool marker layout" in reason
