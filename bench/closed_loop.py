@@ -1,7 +1,8 @@
 """Closed-loop figures (issue 12): in-process Monte Carlo, no sockets.
 
-    python bench/closed_loop.py            # a few minutes on 2 cores
-    python bench/closed_loop.py --quick    # fewer trials, well under a minute
+    python bench/closed_loop.py              # about 10 minutes on a loaded 2-core machine
+    python bench/closed_loop.py --frames 50  # the tables only (about 5 minutes)
+    python bench/closed_loop.py --quick      # fewer trials, about a minute
 
 The reference cell (examples/cell.toml, every recipe) with the tool layout of
 tests/test_closed_loop.py (four balls, about 250 mm across, scalene). The robot is
@@ -21,9 +22,10 @@ noise of a window is drawn as the average of K frames (sigma / sqrt(K) per marke
 Figures: per recipe the p95 of the true final plate error (mm at the plate centre;
 deg) after the first move (open loop) and after 1 and 2 corrections, beside the
 floor (a perfect correction, limited only by measuring both bodies in one window);
-the cell's rule at the default tolerances (fault-14 rate); the window K that meets
-the DN200 targets; the drift check's smallest bump confirmed in 99 % of cycles and
-its false-alarm rate over many simulated home checks (vectorised).
+the cell's rule at the default tolerances (fault-14 rate); the smallest window K
+that meets the DN200 targets with fault 14 <= 1 % on every recipe; the drift check's
+smallest bump confirmed in 99 % of cycles and its false-alarm rate over many simulated
+home checks (vectorised).
 """
 
 from __future__ import annotations
@@ -43,7 +45,7 @@ from cellctl.closed_loop import (
     plate_in_tool,
     tool_errors_batch,
 )
-from cellctl.config import CellConfig, Recipe, example_config_path, load_config
+from cellctl.config import CellConfig, Recipe, VerifyConfig, example_config_path, load_config
 from cellctl.registration import FloatArray, register_batch
 from cellctl.sim.robot import RobotErrorModel
 from cellctl.sim.scene import DEFAULT_HOME
@@ -185,7 +187,7 @@ def accuracy_table(rng: np.random.Generator, k: int, trials: int) -> None:
                   f"   {100 * (1 - ok.mean()):5.2f} %  {p95(mm):5.2f} ;{p95(deg):6.3f}")
 
 
-def choose_window(rng: np.random.Generator, trials: int) -> int:
+def choose_window(rng: np.random.Generator, trials: int) -> None:
     """The smallest K for which, at sigma 0.4 and the default tolerances, DN200 meets its
     targets over the cycles in position and no recipe faults 14 in more than 1 %."""
     print(f"\nsigma 0.4: the window K against the targets (DN200 p95 <= {TARGET_MM} mm and "
@@ -205,8 +207,8 @@ def choose_window(rng: np.random.Generator, trials: int) -> int:
               f"fault-14 rate {100 * worst:.1f} %   {'meets' if meets else '-'}")  # fmt: skip
         if meets and not chosen:
             chosen = k
-    print(f"  chosen: K = {chosen}")
-    return chosen
+    print(f"  smallest K that meets them: {chosen or 'none'}; the tables below use "
+          f"verify.frames (default {VerifyConfig().frames}) unless --frames says otherwise")
 
 
 def drift_looks(rng: np.random.Generator, cfg: CellConfig, sigma: float, n: int,
@@ -290,12 +292,15 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=(__doc__ or "").split("\n")[0])
     parser.add_argument("--quick", action="store_true", help="fewer trials")
     parser.add_argument("--seed", type=int, default=12)
-    parser.add_argument("--frames", type=int, help="the verification window (default: chosen)")
+    parser.add_argument("--frames", type=int,
+                        help="the window of the tables (default verify.frames); skips the choice")
     args = parser.parse_args()
     rng = np.random.default_rng(args.seed)
     t0 = time.perf_counter()
     trials = 1000 if args.quick else 4000
-    k = args.frames or choose_window(rng, trials) or 50
+    if args.frames is None:
+        choose_window(rng, trials)
+    k = args.frames or VerifyConfig().frames
     accuracy_table(rng, k, trials)
     drift_figures(rng, k, 200_000 if args.quick else 1_000_000, 2000 if args.quick else 5000)
     print(f"\n(bench took {time.perf_counter() - t0:.0f} s)")
