@@ -18,13 +18,22 @@ def _fault_rows() -> dict[int, tuple[str, str]]:
     return {int(code): (name, text) for code, name, text in rows}
 
 
+#: codes the pure closed-loop math already defines (cellctl.closed_loop raises them) but
+#: that the running cell does not raise until its issue wires the Verifying state
+DEFINED_NOT_YET_RAISED = {FaultCode.POSITION_NOT_REACHED: 12, FaultCode.CALIBRATION_DRIFT: 12}
+
+
 def test_every_fault_code_is_in_the_table_and_every_other_is_planned() -> None:
     rows = _fault_rows()
     for code in FaultCode:
         if code is FaultCode.NONE:
             continue
         assert rows[int(code)][0] == code.name, code
-        assert not rows[int(code)][1].lower().startswith("*planned"), code  # implemented
+        planned = re.match(r"\*planned, issue (\d+):\*", rows[int(code)][1])
+        if code in DEFINED_NOT_YET_RAISED:
+            assert planned and int(planned.group(1)) == DEFINED_NOT_YET_RAISED[code], code
+        else:
+            assert not planned, code  # implemented
     for value, (name, text) in rows.items():
         if value not in {int(c) for c in FaultCode}:
             assert re.match(r"\*planned, issue \d+:\*", text), (value, name)
