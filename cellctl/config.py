@@ -303,6 +303,15 @@ class RecordingConfig(_Model):
     split_hours: Annotated[float, Field(gt=0)] = 8.0
     keep_files: Annotated[int, Field(ge=1)] = 500
     keep_gb: Annotated[float, Field(gt=0)] = 64.0
+    #: an audited cell records every cycle: while the recorder cannot write (or the free
+    #: space is below `reserve_mb`) READY is 0, START and MOVE are refused (RECORDING_FAILED)
+    required: bool = True
+    #: free space the log dir keeps: below it RECORDING_OK is 0, before the disk is full
+    reserve_mb: Annotated[int, Field(ge=0)] = 256
+
+    @property
+    def reserve_bytes(self) -> int:
+        return self.reserve_mb * 2**20
 
     @property
     def split_bytes(self) -> int:

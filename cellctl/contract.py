@@ -32,6 +32,9 @@ class StatusBit(IntFlag):
     IN_POSITION = 4
     FAULT = 8
     CALIBRATED = 16
+    RECORDING_OK = 32  #: the recorder is writing and flushing (free space above the reserve)
+    ROBOT_LINK_OK = 64  #: the robot link is up and answering
+    MOCAP_LINK_OK = 128  #: marker frames are arriving
 
 
 class Command(IntFlag):

@@ -4,6 +4,6 @@ See docs/audits.md for the topics, the files and the guarantees.
 """
 
 from cellctl.record.metadata import RunMetadata
-from cellctl.record.writer import Recorder, RecorderStats
+from cellctl.record.writer import Recorder, RecorderHealth, RecorderState, RecorderStats
 
-__all__ = ["Recorder", "RecorderStats", "RunMetadata"]
+__all__ = ["Recorder", "RecorderHealth", "RecorderState", "RecorderStats", "RunMetadata"]

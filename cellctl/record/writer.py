@@ -18,6 +18,7 @@ import dataclasses
 import json
 import math
 import os
+import shutil
 import threading
 import time
 import uuid
@@ -25,6 +26,7 @@ from collections import deque
 from collections.abc import Callable, Iterator, MutableMapping, Sequence
 from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
+from enum import StrEnum
 from pathlib import Path
 from types import TracebackType
 from typing import IO, Any, Literal
@@ -67,6 +69,36 @@ class RecorderStats:
     dropped: int = 0  #: events lost: queue full, recorder closed, or no file to write to
     files: int = 0    #: files opened
     errors: int = 0   #: write errors (disk full, permissions...)
+
+
+class RecorderState(StrEnum):
+    """Whether the recorder can keep the record (`Recorder.health`)."""
+
+    OK = "ok"  #: writing, and the free space is above the reserve
+    LOW_SPACE = "low_space"  #: writing, but the free space is below `reserve_bytes`
+    FAILED = "failed"  #: the last write or open failed; the writer retries with the next event
+
+
+@dataclass(frozen=True, slots=True)
+class RecorderHealth:
+    """A snapshot of the recorder's health, written by the writer thread and read by anyone
+    (one attribute, replaced whole: no lock, no I/O on the reader's side)."""
+
+    state: RecorderState = RecorderState.OK
+    reason: str = ""
+    #: write and open failures since the start: a failure and a recovery between two looks
+    #: still show as a changed count
+    failures: int = 0
+
+    @property
+    def ok(self) -> bool:
+        """Writing with room to spare: what `recording.required` asks for."""
+        return self.state is RecorderState.OK
+
+    @property
+    def writing(self) -> bool:
+        """Events are reaching a file (a low disk is still written)."""
+        return self.state is not RecorderState.FAILED
 
 
 def file_name(t: datetime) -> str:
@@ -205,6 +237,7 @@ class Recorder:
         flush_seconds: float = 1.0,
         chunk_bytes: int = 1 * MiB,
         markers_hz: float = 20.0,
+        reserve_bytes: int = 0,
     ) -> None:
         if split_bytes <= 0 or split_seconds <= 0 or retention_files < 1 or queue_size < 1:
             raise ValueError("split_bytes, split_seconds, retention_files and queue_size "
@@ -217,6 +250,9 @@ class Recorder:
         self._retention_bytes = retention_bytes
         self._flush_seconds = flush_seconds
         self._chunk_bytes = chunk_bytes
+        #: free space below this is LOW_SPACE (checked at each open and flush tick; 0: never)
+        self._reserve_bytes = reserve_bytes
+        self._health = RecorderHealth()
         #: /markers is a view for people: at most this rate per window (<= 0: every frame)
         self._markers_ns = int(1e9 / markers_hz) if markers_hz > 0 else 0
         self._markers_last: dict[str, int] = {}
@@ -243,6 +279,11 @@ class Recorder:
         self._open_cycle: str | None = None
         self._retry_open = 0.0
         self._drops_reported = 0
+
+    @property
+    def health(self) -> RecorderHealth:
+        """The writer's last word on the record: cheap and thread-safe (no I/O here)."""
+        return self._health
 
     # -- life cycle ------------------------------------------------------------------------
 
@@ -480,8 +521,33 @@ class Recorder:
             if self._file is not None and self._file.dirty:
                 self._file.flush(fsync=False)
             self._maybe_split(now)
+            if self._file is not None:
+                self._check_space()
         except OSError as err:
             self._write_failed(err)
+
+    def _check_space(self) -> None:
+        """OK or LOW_SPACE from the free space of the log dir (a file is open: it writes)."""
+        state, reason = RecorderState.OK, ""
+        if self._reserve_bytes > 0:
+            try:
+                free = shutil.disk_usage(self._log_dir).free
+            except OSError as err:
+                free, reason = 0, f"free space unknown: {err}"
+            if free < self._reserve_bytes:
+                state = RecorderState.LOW_SPACE
+                reason = reason or (f"{free / MiB:.1f} MB free in {self._log_dir}, below the "
+                                    f"reserve of {self._reserve_bytes / MiB:.0f} MB")
+        if state is not self._health.state or reason != self._health.reason:
+            if state is RecorderState.LOW_SPACE and self._health.state is not state:
+                log.warning("recording space low", reason=reason)
+            elif self._health.state is RecorderState.LOW_SPACE and state is RecorderState.OK:
+                log.info("recording space back above the reserve", log_dir=str(self._log_dir))
+            self._health = RecorderHealth(state, reason, self._health.failures)
+
+    def _set_failed(self, err: OSError) -> None:
+        self._health = RecorderHealth(RecorderState.FAILED, f"{type(err).__name__}: {err}",
+                                      self._health.failures + 1)
 
     def _report_drops(self) -> None:
         """Put in the file itself how many events it lacks."""
@@ -523,6 +589,8 @@ class Recorder:
         self.path = path
         self.stats.files += 1
         self.stats.written += 1  # the "recording opened" line
+        self._health = RecorderHealth(failures=self._health.failures)
+        self._check_space()
         _fsync_dir(self._log_dir)
         log.info("recording to", path=str(path), file_index=self._file_index)
         if self._metadata.calibration is not None:
@@ -551,6 +619,7 @@ class Recorder:
         except OSError as err:
             self._retry_open = time.monotonic() + _RETRY_OPEN_SECONDS
             self.stats.errors += 1
+            self._set_failed(err)
             log.error("cannot open a recording file", log_dir=str(self._log_dir),
                       error=str(err))
             return False
@@ -558,6 +627,7 @@ class Recorder:
 
     def _write_failed(self, err: OSError) -> None:
         self.stats.errors += 1
+        self._set_failed(err)
         log.error("recording write failed: starting a new file", path=str(self.path),
                   error=str(err))
         f, self._file = self._file, None
