@@ -121,13 +121,24 @@ class HomeChecked:
     detail: str
 
 
+@dataclass(frozen=True)
+class HealthChanged:
+    """The recorder's health or a link changed (the runtime looks at them, no I/O)."""
+
+    trigger: ClassVar[str] = "health_changed"
+    recording_ok: bool  # the recorder writes with free space above the reserve
+    robot_link: bool  # the robot link is up and answering
+    mocap_link: bool  # marker frames are arriving
+    recording_reason: str = ""
+
+
 Input = (
     StartCmd | WeldDoneCmd | ResetCmd | CalibrateCmd | SafetyInput | FaultInput
-    | CalibrationDone | Measured | MotionDone | HomeDone | HomeChecked
+    | CalibrationDone | Measured | MotionDone | HomeDone | HomeChecked | HealthChanged
 )
 INPUT_TYPES: tuple[type, ...] = (
     StartCmd, WeldDoneCmd, ResetCmd, CalibrateCmd, SafetyInput, FaultInput,
-    CalibrationDone, Measured, MotionDone, HomeDone, HomeChecked,
+    CalibrationDone, Measured, MotionDone, HomeDone, HomeChecked, HealthChanged,
 )
 TRIGGERS: tuple[str, ...] = tuple(t.trigger for t in INPUT_TYPES)  # type: ignore[attr-defined]
 
@@ -258,6 +269,13 @@ class CellMachine:
     recipes: frozenset[int]
     calibrated: bool = False
     safety: Safety = SAFETY_NONE
+    #: `recording.required`: no START while the recorder cannot write (RECORDING_FAILED)
+    recording_required: bool = True
+    #: the health the runtime saw last (`HealthChanged`); the status bits 5-7 show it
+    recording_ok: bool = True
+    recording_reason: str = ""
+    robot_link: bool = True
+    mocap_link: bool = True
     state: State = field(init=False)
     previous_safety: Safety = field(init=False)
     calibrating: bool = field(default=False, init=False)
@@ -325,13 +343,23 @@ class CellMachine:
             bits |= StatusBit.FAULT
         if self.calibrated:
             bits |= StatusBit.CALIBRATED
+        if self.recording_ok:
+            bits |= StatusBit.RECORDING_OK
+        if self.robot_link:
+            bits |= StatusBit.ROBOT_LINK_OK
+        if self.mocap_link:
+            bits |= StatusBit.MOCAP_LINK_OK
         return bits
 
     @property
     def ready(self) -> bool:
         """A START now would be accepted (recipe aside)."""
         return (self.state == S.Calibrated and not self.calibrating and self.safety.all_ok
-                and self.home == Home.AT_HOME)
+                and self.home == Home.AT_HOME and not self._recording_refuses())
+
+    def _recording_refuses(self) -> bool:
+        """A cell that requires its record cannot record now."""
+        return self.recording_required and not self.recording_ok
 
     # guards (transitions calls them with the EventData)
 
@@ -353,6 +381,9 @@ class CellMachine:
             return code, f"START refused: {code.name} ({self._safety_text()})"
         if self.home != Home.AT_HOME:
             return FaultCode.ROBOT_NOT_READY, "START refused: robot not confirmed at home"
+        if self._recording_refuses():
+            return (FaultCode.RECORDING_FAILED,
+                    f"START refused: the recorder cannot write ({self.recording_reason})")
         if valve_code not in self.recipes:
             return FaultCode.UNKNOWN_RECIPE, f"START refused: valve code {valve_code} has no recipe"
         return None
@@ -379,6 +410,9 @@ class CellMachine:
 
     def _not_at_home(self, ev: EventData) -> bool:
         return not ev.kwargs["inp"].at_home and self.safety.robot_ready
+
+    def _robot_link_down(self, ev: EventData) -> bool:
+        return not self.robot_link
 
     # actions (run before the state changes)
 
@@ -465,6 +499,11 @@ class CellMachine:
         elif rose and self.home == Home.UNKNOWN:
             self._effects.append(VerifyHome())
 
+    def _take_health(self, ev: EventData) -> None:
+        inp: HealthChanged = ev.kwargs["inp"]
+        self.recording_ok, self.recording_reason = inp.recording_ok, inp.recording_reason
+        self.robot_link, self.mocap_link = inp.robot_link, inp.mocap_link
+
     def _home_checked(self, ev: EventData) -> None:
         if ev.kwargs["inp"].at_home and self.safety.robot_ready:
             self.home = Home.AT_HOME
@@ -530,8 +569,8 @@ CALIBRATING = Guard(M._calibrating, "calibrating", "calibration running")
 SAFE = Guard(M._safety_ok, "safety ok", "ESTOP_OK, GUARD_OK and ROBOT_READY are 1")
 UNSAFE = Guard(M._safety_lost, "safety lost", "a safety bit is 0")
 START_REFUSED = Guard(M._start_refused, "refused",
-                      "a safety bit is 0, the robot is not confirmed at home,"
-                      " or the recipe is unknown")
+                      "a safety bit is 0, the robot is not confirmed at home, the recording"
+                      " is required and cannot be written, or the recipe is unknown")
 CALIBRATE_REFUSED = Guard(M._calibrate_refused, "refused",
                           "a safety bit is 0 or the robot is not confirmed at home")
 CALIBRATION_UNSAFE = Guard(M._calibration_unsafe, "calibrating, safety lost",
@@ -540,6 +579,8 @@ WELD_UNSAFE = Guard(M._weld_unsafe, "ESTOP or ROBOT_READY lost",
                     "ESTOP_OK or ROBOT_READY is 0")
 NOT_AT_HOME = Guard(M._not_at_home, "not at home",
                     "robot away from home while ROBOT_READY is 1")
+ROBOT_LINK_DOWN = Guard(M._robot_link_down, "robot link down",
+                        "the robot link is down (ROBOT_LINK_OK is 0)")
 HAS_CALIBRATION = Guard(M._has_calibration, "calibrated",
                         "a valid calibration is loaded")
 
@@ -568,6 +609,7 @@ ROWS: tuple[Row, ...] = (
     Row("start", (S.Idle,), S.Fault, "refused: NOT_CALIBRATED", fault=FaultCode.NOT_CALIBRATED),
     Row("start", (S.Calibrated,), S.Fault,
         "refused: ESTOP / GUARD_OPEN / ROBOT_NOT_READY (safety or robot not confirmed at home),"
+        " RECORDING_FAILED (`recording.required` and the recorder cannot write),"
         " else UNKNOWN_RECIPE", guard=START_REFUSED, action=M._refuse_start),
     Row("start", (S.Calibrated,), S.Measuring, "new cycle: collect the casting's window",
         action=M._begin_cycle),
@@ -582,6 +624,9 @@ ROWS: tuple[Row, ...] = (
     Row("weld_done", tuple(s for s in ALL if s != S.AwaitingWeld), None,
         "ignored: not awaiting a weld"),
     # RESET
+    Row("reset", (S.Fault,), None,
+        "acknowledged and ignored: the fault stays until the robot link is back",
+        guard=ROBOT_LINK_DOWN),
     Row("reset", (S.Fault,), S.Reset, "fault cleared, robot goes HOME", guard=SAFE,
         action=M._clear_fault),
     Row("reset", (S.Fault,), None, "ignored: stay in Fault until all safety bits are 1"),
@@ -636,6 +681,11 @@ ROWS: tuple[Row, ...] = (
     Row("home_checked", IDLE_ISH, None,
         "robot confirmed at home (only while ROBOT_READY is 1)", action=M._home_checked),
     Row("home_checked", (S.Measuring, S.Moving, S.AwaitingWeld, S.Reset, S.Fault), None, STALE),
+    # the recorder's health and the links
+    Row("health_changed", ALL, None,
+        "RECORDING_OK, ROBOT_LINK_OK, MOCAP_LINK_OK follow; with `recording.required` READY"
+        " and START follow RECORDING_OK, and a cycle under way runs to its end (its MOVE is"
+        " withheld by the motion gate)", action=M._take_health),
 )
 
 

@@ -21,6 +21,7 @@ from cellctl.states import (
     CycleStarted,
     FaultInput,
     FaultRaised,
+    HealthChanged,
     Home,
     HomeChecked,
     HomeDone,
@@ -48,6 +49,10 @@ UNKNOWN = 8
 OK = Safety(True, True, True)
 OAT = Oat(10.0, -5.0, -100.0, 1.0, 2.0, 3.0)
 DOC = Path(__file__).resolve().parents[1] / "docs" / "operation.md"
+
+
+#: the recorder and both links healthy: the bits a machine that was told nothing shows
+LINKS = StatusBit.RECORDING_OK | StatusBit.ROBOT_LINK_OK | StatusBit.MOCAP_LINK_OK
 
 
 def at_home(calibrated: bool = True) -> CellMachine:
@@ -84,28 +89,28 @@ def test_state_register_values_are_the_contracts() -> None:
         "Idle": 0, "Calibrated": 1, "Measuring": 2, "Moving": 3, "AwaitingWeld": 4,
         "Reset": 5, "Fault": 9,
     }
-    assert [int(b) for b in StatusBit] == [1, 2, 4, 8, 16]
+    assert [int(b) for b in StatusBit] == [1, 2, 4, 8, 16, 32, 64, 128]
 
 
 def test_full_cycle_effects_and_status_bits() -> None:
     m = at_home()
-    assert m.status == StatusBit.READY | StatusBit.CALIBRATED
+    assert m.status == StatusBit.READY | StatusBit.CALIBRATED | LINKS
     eff = m.handle(StartCmd(RECIPE))
     assert eff[:2] == [CycleStarted(1, RECIPE), Measure(RECIPE)]
     assert eff[2] == Transitioned(State.Calibrated, State.Measuring, "start")
-    assert m.status == StatusBit.BUSY | StatusBit.CALIBRATED
+    assert m.status == StatusBit.BUSY | StatusBit.CALIBRATED | LINKS
     assert kinds(m.handle(Measured(OAT))) == [Move, Transitioned]
     assert m.state == State.Moving and m.home == Home.AWAY
-    assert m.status == StatusBit.BUSY | StatusBit.CALIBRATED
+    assert m.status == StatusBit.BUSY | StatusBit.CALIBRATED | LINKS
     m.handle(MotionDone())
     assert m.state == State.AwaitingWeld
-    assert m.status == StatusBit.IN_POSITION | StatusBit.CALIBRATED
+    assert m.status == StatusBit.IN_POSITION | StatusBit.CALIBRATED | LINKS
     assert kinds(m.handle(WeldDoneCmd())) == [HomeMove, Transitioned]
-    assert m.state == State.Reset and m.status == StatusBit.BUSY | StatusBit.CALIBRATED
+    assert m.state == State.Reset and m.status == StatusBit.BUSY | StatusBit.CALIBRATED | LINKS
     eff = m.handle(HomeDone())
     assert eff[0] == CycleEnded(ok=True)
     assert m.state == State.Calibrated and m.cycle_count == 1 and m.home == Home.AT_HOME
-    assert m.status == StatusBit.READY | StatusBit.CALIBRATED
+    assert m.status == StatusBit.READY | StatusBit.CALIBRATED | LINKS
     assert m.handle(StartCmd(RECIPE))[0] == CycleStarted(2, RECIPE)
 
 
@@ -260,12 +265,12 @@ def test_calibration_from_idle_and_recalibration() -> None:
     m = at_home(calibrated=False)
     assert not m.ready and not m.status & StatusBit.CALIBRATED
     assert m.handle(CalibrateCmd()) == [Calibrate()]
-    assert m.calibrating and m.status == StatusBit.BUSY and m.state == State.Idle
+    assert m.calibrating and m.status == StatusBit.BUSY | LINKS and m.state == State.Idle
     assert kinds(m.handle(CalibrateCmd())) == [Ignored]
     assert kinds(m.handle(StartCmd(RECIPE))) == [Ignored]  # BUSY: not a NOT_CALIBRATED fault
     eff = m.handle(CalibrationDone())
     assert eff == [Transitioned(State.Idle, State.Calibrated, "calibration_done")]
-    assert m.status == StatusBit.READY | StatusBit.CALIBRATED
+    assert m.status == StatusBit.READY | StatusBit.CALIBRATED | LINKS
     # recalibrate from Calibrated
     assert m.handle(CalibrateCmd()) == [Calibrate()]
     assert not m.ready
@@ -325,6 +330,7 @@ def test_every_input_is_defined_in_every_state(state: State, trigger_type: type)
         FaultInput: FaultInput(FaultCode.PLC_LOST, "x"), CalibrationDone: CalibrationDone(),
         Measured: Measured(OAT), MotionDone: MotionDone(), HomeDone: HomeDone(),
         HomeChecked: HomeChecked(True, "x"),
+        HealthChanged: HealthChanged(False, False, False, "x"),
     }
     m = machine_in(state)
     m.handle(samples[trigger_type])  # never a MachineError
@@ -384,15 +390,18 @@ inputs = st.one_of(
     st.builds(FaultInput, st.sampled_from(list(FaultCode)[1:]), st.just("random")),
     st.just(CalibrationDone()), st.just(Measured(OAT)), st.just(MotionDone()),
     st.just(HomeDone()), st.builds(HomeChecked, st.booleans(), st.just("random")),
+    st.builds(HealthChanged, st.booleans(), st.booleans(), st.booleans(), st.just("random")),
 )
 
 
 @settings(max_examples=400, deadline=None)
-@given(calibrated=st.booleans(), start_safety=bits, sequence=st.lists(inputs, max_size=60))
+@given(calibrated=st.booleans(), start_safety=bits, required=st.booleans(),
+       sequence=st.lists(inputs, max_size=60))
 def test_random_sequences_never_move_outside_the_rules(
-    calibrated: bool, start_safety: Safety, sequence: list[states.Input]
+    calibrated: bool, start_safety: Safety, required: bool, sequence: list[states.Input]
 ) -> None:
-    m = CellMachine(recipes=frozenset({RECIPE}), calibrated=calibrated, safety=start_safety)
+    m = CellMachine(recipes=frozenset({RECIPE}), calibrated=calibrated, safety=start_safety,
+                    recording_required=required)
     m.take_effects()
     moves_this_cycle = 0
     faulted_since_start = False
@@ -410,9 +419,10 @@ def test_random_sequences_never_move_outside_the_rules(
                 assert moves_this_cycle == 1, "a motion is never resent or resumed"
             if isinstance(e, HomeMove):
                 assert (isinstance(inp, WeldDoneCmd) and before == State.AwaitingWeld) or (
-                    isinstance(inp, ResetCmd) and before == State.Fault)
+                    isinstance(inp, ResetCmd) and before == State.Fault and m.robot_link)
             if isinstance(e, CycleStarted):
                 assert before == State.Calibrated and m.ready is False
+                assert m.recording_ok or not required, "no cycle starts unrecorded"
                 moves_this_cycle, faulted_since_start = 0, False
         if any(isinstance(e, FaultRaised) for e in eff):
             assert isinstance(eff[0], Stop)
@@ -424,5 +434,67 @@ def test_random_sequences_never_move_outside_the_rules(
         assert bool(m.status & StatusBit.CALIBRATED) == m.calibrated
         if m.status & StatusBit.READY:
             assert m.state == State.Calibrated and m.safety.all_ok and m.home == Home.AT_HOME
+            assert m.recording_ok or not required
+        assert bool(m.status & StatusBit.RECORDING_OK) == m.recording_ok
+        assert bool(m.status & StatusBit.ROBOT_LINK_OK) == m.robot_link
+        assert bool(m.status & StatusBit.MOCAP_LINK_OK) == m.mocap_link
+        if isinstance(inp, HealthChanged):
+            assert m.state == before, "a health change alone never changes the state"
         if isinstance(inp, SafetyInput) and before in (State.Measuring, State.Moving, State.Reset):
             assert m.state == State.Fault or inp.safety.all_ok
+
+
+# --- the recorder's health and the links (issue 11) -------------------------------------
+
+FAILED = HealthChanged(recording_ok=False, robot_link=True, mocap_link=True,
+                       recording_reason="OSError: [Errno 28] No space left on device")
+HEALTHY = HealthChanged(recording_ok=True, robot_link=True, mocap_link=True)
+
+
+def test_a_required_recording_that_cannot_be_written_refuses_start() -> None:
+    m = at_home()
+    assert m.handle(FAILED) == [] and m.state == State.Calibrated
+    assert m.status == StatusBit.CALIBRATED | StatusBit.ROBOT_LINK_OK | StatusBit.MOCAP_LINK_OK
+    eff = m.handle(StartCmd(RECIPE))
+    assert m.state == State.Fault and m.fault_code == FaultCode.RECORDING_FAILED
+    assert "No space left" in m.fault_reason
+    assert not any(isinstance(e, CycleStarted | Measure) for e in eff)
+    m.handle(ResetCmd())  # the robot goes home; READY stays 0 until the recorder writes
+    m.handle(HomeDone())
+    assert m.state == State.Calibrated and not m.ready
+    m.handle(HEALTHY)
+    assert m.ready and m.status == StatusBit.READY | StatusBit.CALIBRATED | LINKS
+
+
+def test_a_recording_not_required_only_shows_on_its_bit() -> None:
+    m = at_home()
+    m.recording_required = False
+    m.handle(FAILED)
+    assert m.ready and m.status == (StatusBit.READY | StatusBit.CALIBRATED
+                                    | StatusBit.ROBOT_LINK_OK | StatusBit.MOCAP_LINK_OK)
+    assert m.handle(StartCmd(RECIPE))[0] == CycleStarted(1, RECIPE)
+
+
+@pytest.mark.parametrize("state", [State.Measuring, State.Moving, State.AwaitingWeld,
+                                   State.Reset])
+def test_a_recorder_failure_during_a_cycle_does_not_stop_it(state: State) -> None:
+    m = machine_in(state)
+    assert m.handle(FAILED) == [] and m.state == state and m.fault_code == FaultCode.NONE
+    for inp in [Measured(OAT), MotionDone(), WeldDoneCmd(), HomeDone()][
+            [State.Measuring, State.Moving, State.AwaitingWeld, State.Reset].index(state):]:
+        m.handle(inp)
+    assert m.state == State.Calibrated and m.cycle_count == 1, "the cycle ran to its end"
+    m.handle(StartCmd(RECIPE))
+    assert m.state == State.Fault and m.fault_code == FaultCode.RECORDING_FAILED
+
+
+def test_reset_while_the_robot_link_is_down_is_ignored() -> None:
+    m = machine_in(State.Fault)
+    m.handle(HealthChanged(recording_ok=True, robot_link=False, mocap_link=True))
+    assert not m.status & StatusBit.ROBOT_LINK_OK
+    eff = m.handle(ResetCmd())
+    assert m.state == State.Fault and m.fault_code == FaultCode.MOCAP_LOST
+    why = "acknowledged and ignored: the fault stays until the robot link is back"
+    assert eff == [Ignored("reset", State.Fault, why)]
+    m.handle(HEALTHY)
+    assert kinds(m.handle(ResetCmd())) == [HomeMove, Transitioned] and m.state == State.Reset
