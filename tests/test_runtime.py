@@ -135,7 +135,8 @@ async def test_calibration_and_cycles_are_mirrored_and_recorded(
         assert report.error_deg is not None and report.error_deg < 0.5
     block = plc.status()
     assert block.state == State.Calibrated and block.cycle_count == 2
-    assert block.status == StatusBit.READY | StatusBit.CALIBRATED
+    assert block.status == (StatusBit.READY | StatusBit.CALIBRATED | StatusBit.RECORDING_OK
+                            | StatusBit.ROBOT_LINK_OK | StatusBit.MOCAP_LINK_OK)
     moves = lines(cell, "MOVE")
     assert len(moves) == 2 and len(lines(cell, "HOME")) == 2
     # last_motion on the PLC is the last MOVE, in 0.1 mm / 0.01 deg

@@ -149,8 +149,11 @@ class FakeRobot:
 class FakeMocap:
     """Frames of a scene where too few markers are seen."""
 
-    async def collect(self, n: int, timeout: float) -> list[MarkerFrame]:
-        return [MarkerFrame(i, float(i), float(i), np.zeros((2, 3))) for i in range(n)]
+    async def collect(self, n: int, timeout: float,
+                      into: list[MarkerFrame] | None = None) -> list[MarkerFrame]:
+        frames = [] if into is None else into
+        frames.extend(MarkerFrame(i, float(i), float(i), np.zeros((2, 3))) for i in range(n))
+        return frames
 
 
 def activities(cfg: CellConfig, journal: CycleJournal, tmp_path: Path, *,

@@ -196,11 +196,16 @@ class MocapSource(ABC):
             self._waiting -= 1
             self._last_demand = time.monotonic()
 
-    async def collect(self, n: int, timeout: float) -> list[MarkerFrame]:
-        """The next `n` frames received after this call; MocapLost if not all within `timeout`."""
+    async def collect(self, n: int, timeout: float,
+                      into: list[MarkerFrame] | None = None) -> list[MarkerFrame]:
+        """The next `n` frames received after this call; MocapLost if not all within `timeout`.
+
+        `into`: the list to fill (and return), so that a caller cancelled or timed out
+        meanwhile still has the frames that did arrive (an aborted window is recorded)."""
         if n < 1:
             raise ValueError(f"collect needs n >= 1, got {n}")
-        collector = _Collector(n, asyncio.get_running_loop().create_future())
+        collector = _Collector(n, asyncio.get_running_loop().create_future(),
+                               [] if into is None else into)
         self._demand()  # first: what it reads now arrived before the call
         self._collectors.append(collector)
         try:

@@ -27,7 +27,7 @@ from cellctl.contract import Safety
 from cellctl.faults import CellFault, FaultCode
 from cellctl.io.mocap import MarkerFrame
 from cellctl.io.robot import Motion
-from cellctl.runtime.journal import CycleJournal
+from cellctl.runtime.journal import CycleJournal, Window
 from cellctl.solver import Calibration, SolutionOutOfLimits, calibrate, solve_cycle
 from cellctl.states import safety_fault
 from cellctl.transform import Oat, Transform
@@ -46,7 +46,8 @@ class Robot(Protocol):
 class Frames(Protocol):
     """What the activities need of a `MocapSource`."""
 
-    async def collect(self, n: int, timeout: float) -> list[MarkerFrame]: ...
+    async def collect(self, n: int, timeout: float,
+                      into: list[MarkerFrame] | None = None) -> list[MarkerFrame]: ...
 
 
 class SafetyView(Protocol):
@@ -60,12 +61,17 @@ class SafetyView(Protocol):
 
 class MotionGate:
     """No MOVE or HOME unless the PLC is connected and ESTOP_OK, GUARD_OK, ROBOT_READY are
-    1 now (the freshest register value, not the machine's last picture of it)."""
+    1 now (the freshest register value, not the machine's last picture of it); with
+    `recording_required`, no MOVE (corrective ones too) while the recorder cannot write,
+    read from its state (no fsync, no I/O: the MOVE leaves as fast as before). A HOME is
+    never withheld for the record: a robot goes home whatever the disk."""
 
     def __init__(self, plc: SafetyView, robot: Robot, journal: CycleJournal,
-                 on_sent: Callable[[Motion, Oat | None], None]) -> None:
+                 on_sent: Callable[[Motion, Oat | None], None], *,
+                 recording_required: bool = True) -> None:
         self.plc, self.robot, self.journal = plc, robot, journal
         self.on_sent = on_sent
+        self.recording_required = recording_required
 
     def send(self, kind: Literal["move", "home"], oat: Oat | None) -> Motion:
         if not self.plc.connected:
@@ -74,6 +80,11 @@ class MotionGate:
         code = safety_fault(live)
         if code is not None:
             raise CellFault(f"{kind.upper()} withheld: {code.name} (safety {live})", code)
+        if kind == "move" and self.recording_required:
+            health = self.journal.recording_health
+            if not health.ok:
+                raise CellFault(f"MOVE withheld: the recorder cannot write ({health.reason})",
+                                FaultCode.RECORDING_FAILED)
         if kind == "move":
             assert oat is not None
             motion = self.robot.move(oat)
@@ -155,10 +166,14 @@ class Activities:
                  rms_mm=round(solution.rms_mm, 4), frames_used=solution.frames_used)
         return states.Measured(solution.oat)
 
-    async def _window(self, window: Literal["calibration", "measure"], n: int,
+    async def _window(self, window: Window, n: int,
                       timeout: float) -> list[Any]:
-        frames = await self.mocap.collect(n, timeout)
-        self.journal.mocap_frames(window, frames)
+        """Collect a window; its frames are recorded even when it is cut short."""
+        frames = self.journal.open_window(window)
+        try:
+            await self.mocap.collect(n, timeout, frames)
+        finally:
+            self.journal.close_window(frames)
         return [f.markers for f in frames]
 
 

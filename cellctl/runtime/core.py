@@ -58,6 +58,8 @@ COMMAND_INPUTS: dict[Command, Callable[[CommandEdge], states.Input]] = {
 }
 #: how long `close` waits for the ACK of a shutdown STOP
 STOP_ACK_WAIT = 0.5
+#: how often the recorder's health and the links are looked at (attribute reads, no I/O)
+HEALTH_PERIOD = 0.1
 #: the PLC commands' triggers: an ignored one is logged at info, other inputs at debug
 COMMAND_TRIGGERS = frozenset(t.trigger for t in (
     states.StartCmd, states.WeldDoneCmd, states.ResetCmd, states.CalibrateCmd))
@@ -150,13 +152,17 @@ class CellRuntime:
                 cfg.config_text, recipes_json=cfg.recipes_json(),
                 calibration=None if calibration is None else calibration.to_dict()),
             split_bytes=rec.split_bytes, split_seconds=rec.split_hours * 3600.0,
-            retention_files=rec.keep_files, retention_bytes=rec.keep_bytes)
+            retention_files=rec.keep_files, retention_bytes=rec.keep_bytes,
+            reserve_bytes=rec.reserve_bytes)
         self.journal = CycleJournal(self.recorder, IdSequence(state_dir / SEQUENCE_FILE))
         self.machine = CellMachine(recipes=frozenset(cfg.recipes),
-                                   calibrated=calibration is not None, safety=self.plc.safety)
+                                   calibrated=calibration is not None, safety=self.plc.safety,
+                                   recording_required=rec.required, recording_ok=False,
+                                   robot_link=False, mocap_link=False)  # until looked at
         self.activities = Activities(
             cfg, robot=self.robot, mocap=self.mocap, journal=self.journal,
-            gate=MotionGate(self.plc, self.robot, self.journal, self._motion_sent),
+            gate=MotionGate(self.plc, self.robot, self.journal, self._motion_sent,
+                            recording_required=rec.required),
             calibration=calibration, calibration_path=state_dir / CALIBRATION_FILE)
         self.runner = ActivityRunner(self._feed)
         self.supervisor = Supervisor(
@@ -168,6 +174,7 @@ class CellRuntime:
         self._inbox: deque[states.Input] = deque()
         self._feeding = False
         self._closing = False
+        self._health: states.HealthChanged | None = None
 
     def _load_calibration(self, path: Path) -> Calibration | None:
         calibration, why = load_calibration(path, self.cfg)
@@ -191,11 +198,13 @@ class CellRuntime:
         except CellFault as err:  # a fault: the start-up WHERE fails and says so
             log.error("robot_not_connected", reason=err.reason)
             self.supervisor.robot_lost()
-        self.supervisor.start({"cell-plc-events": self._pump_plc()})
+        self.supervisor.start({"cell-plc-events": self._pump_plc(),
+                               "cell-health": self._watch_health()})
         log.info("cell_started", state=self.machine.state.name, plc=self.plc.where,
                  robot=self.robot.endpoint, mocap=self.mocap.endpoint,
                  recording=str(self.journal.path))
         self._apply(self.machine.take_effects())
+        self._check_health()
         self._mirror()
 
     async def close(self) -> None:
@@ -224,13 +233,17 @@ class CellRuntime:
         while True:
             event = await self.plc.next_event()
             self.journal.plc_in(event)
+            if isinstance(event, CommandEdge):
+                self._check_health()  # a START or a RESET is judged on the links as they are
             for inp in plc_inputs(event, self.plc.safety):
                 self._feed(inp)
 
     def _robot_fault(self, fault: CellFault) -> None:
         """The robot driver lost the link (on its own): a fault in every state."""
         self.supervisor.robot_lost()
-        asyncio.get_running_loop().call_soon(self._feed, FaultInput(fault.code, fault.reason))
+        loop = asyncio.get_running_loop()
+        loop.call_soon(self._check_health)
+        loop.call_soon(self._feed, FaultInput(fault.code, fault.reason))
 
     def _robot_line(self, direction: Literal["tx", "rx"], line: str) -> None:
         self.journal.robot_line(direction, line)
@@ -242,6 +255,31 @@ class CellRuntime:
         if self.machine.state == State.Fault:
             # the link may have dropped mid-motion: the robot hears STOP before anything
             self._send_stop("robot link back while in Fault")
+        self._check_health()
+
+    async def _watch_health(self) -> None:
+        while True:
+            await asyncio.sleep(HEALTH_PERIOD)
+            self._check_health()
+
+    def _check_health(self) -> None:
+        """Show the machine the recorder's health and the links when one changed."""
+        recording = self.journal.recording_health
+        now = states.HealthChanged(recording_ok=recording.ok, robot_link=self.robot.connected,
+                                   mocap_link=self.mocap.connected,
+                                   recording_reason=recording.reason)
+        last = self._health
+        if last is not None and (last.recording_ok, last.robot_link, last.mocap_link) == (
+                now.recording_ok, now.robot_link, now.mocap_link):
+            return
+        self._health = now
+        if last is None or last.recording_ok != now.recording_ok:
+            if now.recording_ok:
+                log.info("recording_ok")
+            else:
+                log.warning("recording_not_ok", reason=now.recording_reason,
+                            state=recording.state.value, required=self.cfg.recording.required)
+        self._feed(now)
 
     def _feed(self, inp: states.Input) -> None:
         """Apply an input and everything it sets off; re-entrant calls are queued in order."""

@@ -27,7 +27,7 @@ from cellctl.faults import FaultCode
 from cellctl.io.mocap import MarkerFrame
 from cellctl.io.plc_modbus import CommandEdge, PlcEvent, PlcLost, SafetyChanged, StatusBlock
 from cellctl.logs import add_processor
-from cellctl.record import Recorder
+from cellctl.record import Recorder, RecorderHealth
 from cellctl.transform import Oat
 
 log = structlog.get_logger()
@@ -40,6 +40,7 @@ SEQUENCE_FILE = "sequence.json"
 
 RunKind = Literal["cycle", "calibration"]
 Result = Literal["ok", "fault", "aborted"]
+Window = Literal["calibration", "measure"]
 
 
 def stamp(t: float | None = None) -> str:
@@ -167,6 +168,18 @@ class CycleJournal:
         self._ended = False
         self._outcome: tuple[Result, dict[str, Any] | None] = ("ok", None)
         self._untap: list[Callable[[], None]] = []
+        #: the frames of the window being collected: recorded when it closes, or when its run
+        #: ends first (a fault cancelled it), so that an aborted window keeps its frames
+        self._window: tuple[Window, list[MarkerFrame]] | None = None
+        #: the first fault of the run in progress; a calibration's result is recorded; why
+        #: a run was aborted without a fault (shutdown)
+        self._run_fault: tuple[FaultCode, str] | None = None
+        self._result_recorded = False
+        self._aborted = ""
+        #: the recorder's health when the cycle in progress began
+        self._health_at_begin: RecorderHealth | None = None
+        #: cycles the recorder could not write since the last cycle summary it could
+        self.unrecorded = 0
 
     # --- the recording ---------------------------------------------------------------------
 
@@ -189,6 +202,11 @@ class CycleJournal:
         return self.recorder.path
 
     @property
+    def recording_health(self) -> RecorderHealth:
+        """The recorder's health as its writer thread last set it (no I/O)."""
+        return self.recorder.health
+
+    @property
     def run_id(self) -> str | None:
         return None if self.run is None else str(self.run)
 
@@ -204,7 +222,9 @@ class CycleJournal:
     # --- runs ------------------------------------------------------------------------------
 
     def begin_cycle(self, number: int, valve_code: int) -> None:
-        self.run = self._ids.new_id("cycle")
+        self._begin_run("cycle")
+        assert self.run is not None
+        self._health_at_begin = self.recorder.health
         self.cycle = OpenCycle(self.run, number, valve_code)
         self.cycle.enter(PHASES[State.Measuring], time.monotonic())
         log.info("cycle_started", valve_code=valve_code, number=number)
@@ -215,7 +235,11 @@ class CycleJournal:
             self._ended, self._outcome = True, (result, fault)
 
     def begin_calibration(self) -> None:
-        self.run = self._ids.new_id("calibration")
+        self._begin_run("calibration")
+
+    def _begin_run(self, kind: RunKind) -> None:
+        self.run = self._ids.new_id(kind)
+        self._run_fault, self._result_recorded, self._aborted = None, False, ""
 
     def end_calibration(self) -> None:
         """The calibration activity is over (answered or cancelled): closes at `settle()`."""
@@ -224,6 +248,7 @@ class CycleJournal:
 
     def abort(self, reason: str) -> None:
         """Close whatever run is open now (cellctl shuts down)."""
+        self._aborted = reason
         if self.cycle is not None:
             self.end_cycle("aborted", {"reason": reason})
         else:
@@ -235,6 +260,7 @@ class CycleJournal:
         if not self._ended or self.run is None:
             return
         self._ended = False
+        self.close_window()
         run, cycle, self.cycle = self.run, self.cycle, None
         if cycle is not None:
             result, fault = self._outcome
@@ -242,9 +268,30 @@ class CycleJournal:
             summary = cycle.summary()
             log.info("cycle_ended", result=result, duration_s=round(cycle.duration or 0.0, 3),
                      phases=summary["phases"], fault=fault)
+            self._count_unrecorded(summary)
             self.recorder.cycle_summary(summary)
+        elif not self._result_recorded:  # cut short (a fault, a shutdown): its end, its kind
+            cut = self._run_fault
+            self.recorder.calibration_result(
+                str(run), None, f"aborted: {self._aborted}" if cut is None
+                else f"{cut[0].name}: {cut[1]}")
         self.recorder.end_cycle(str(run))  # last: the flush (and fsync) covers the run
         self.run = None
+
+    def _count_unrecorded(self, summary: dict[str, Any]) -> None:
+        """A cycle the recorder could not write (failed at its start, its end or between)
+        is counted in the log; the next cycle it can write carries the count in its summary."""
+        begin, now = self._health_at_begin, self.recorder.health
+        lost = not now.writing or (begin is not None and (
+            not begin.writing or begin.failures != now.failures))
+        if lost:
+            self.unrecorded += 1
+            log.warning("cycle_not_recorded", unrecorded_cycles=self.unrecorded,
+                        recording=now.reason)
+        elif self.unrecorded:
+            summary["unrecorded_cycles"] = self.unrecorded
+            log.warning("recording_caught_up", unrecorded_cycles=self.unrecorded)
+            self.unrecorded = 0
 
     # --- what happens, recorded under the run's id ------------------------------------------
 
@@ -257,6 +304,8 @@ class CycleJournal:
     def fault(self, code: FaultCode, reason: str, state: State, latched: bool) -> None:
         log.error("fault", code=int(code), fault=code.name, reason=reason, state=state.name,
                   latched=latched)
+        if self.run is not None and self._run_fault is None:
+            self._run_fault = (code, reason)
         self.recorder.fault(self.run_id, int(code), code.name, reason, state.name)
 
     def plc_in(self, event: PlcEvent) -> None:
@@ -294,8 +343,22 @@ class CycleJournal:
             self.cycle.motion = oat
         self.recorder.motion(self.run_id, kind, oat, seq)
 
-    def mocap_frames(self, window: Literal["calibration", "measure"],
-                     frames: Sequence[MarkerFrame]) -> None:
+    def open_window(self, window: Window) -> list[MarkerFrame]:
+        """The list a collection of frames fills; its frames are recorded at `close_window`,
+        or when the run ends before (the collecting task cancelled by a fault)."""
+        frames: list[MarkerFrame] = []
+        self._window = (window, frames)
+        return frames
+
+    def close_window(self, frames: list[MarkerFrame] | None = None) -> None:
+        """Record the open window's frames, once (`frames`: only if that one is still open;
+        a cancelled task's late close finds it recorded already)."""
+        if self._window is None or (frames is not None and self._window[1] is not frames):
+            return
+        (window, taken), self._window = self._window, None
+        self.mocap_frames(window, taken)
+
+    def mocap_frames(self, window: Window, frames: Sequence[MarkerFrame]) -> None:
         for f in frames:
             self.recorder.mocap_frame(self.run_id, window, f.frame, f.t_source, f.t_receive,
                                       f.markers)
@@ -308,6 +371,7 @@ class CycleJournal:
             self.cycle.solution = solution
 
     def calibration_result(self, result: dict[str, Any] | None, error: str | None) -> None:
+        self._result_recorded = True
         self.recorder.calibration_result(self.run_id, result, error)
 
     def set_calibration(self, calibration: dict[str, Any]) -> None:
