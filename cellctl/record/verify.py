@@ -50,6 +50,7 @@ class Verdict(StrEnum):
     VERIFIED = "verified"
     FAULT_REPRODUCED = "fault reproduced"
     NOT_SOLVED = "not solved"
+    ABORTED = "aborted"
     INCOMPLETE = "incomplete"
     MISMATCH = "mismatch"
     UNVERIFIABLE = "unverifiable"
@@ -173,8 +174,8 @@ def _precheck(cycle: CycleRecord) -> Check | None:
             return Verdict.INCOMPLETE, "calibration without a recorded result"
         if cycle.calibration_result.get("calibration") is None:
             name = (cycle.fault or {}).get("name")
-            if name != FaultCode.CALIBRATION_INVALID.name:  # e.g. MOCAP_LOST: nothing computed
-                return Verdict.NOT_SOLVED, f"calibration ended by {name}"
+            if name != FaultCode.CALIBRATION_INVALID.name:  # e.g. GUARD_OPEN: cut short
+                return Verdict.ABORTED, f"calibration aborted by {name}"
         return None
     move = cycle.move()
     if move is None and cycle.solution is None and (code is None or code not in SOLVER_FAULTS):
