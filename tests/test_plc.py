@@ -402,7 +402,8 @@ def test_contract_values_are_the_wire_contracts() -> None:
         ("Idle", 0), ("Calibrated", 1), ("Measuring", 2), ("Moving", 3), ("AwaitingWeld", 4),
         ("Reset", 5), ("Fault", 9)]
     assert [(b.name, int(b)) for b in contract.StatusBit] == [
-        ("READY", 1), ("BUSY", 2), ("IN_POSITION", 4), ("FAULT", 8), ("CALIBRATED", 16)]
+        ("READY", 1), ("BUSY", 2), ("IN_POSITION", 4), ("FAULT", 8), ("CALIBRATED", 16),
+        ("RECORDING_OK", 32), ("ROBOT_LINK_OK", 64), ("MOCAP_LINK_OK", 128)]
     assert [(c.name, int(c)) for c in contract.Command] == [
         ("START", 1), ("WELD_DONE", 2), ("RESET", 4), ("CALIBRATE", 8)]
     assert contract.ALL_COMMANDS == 15

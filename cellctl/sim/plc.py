@@ -16,6 +16,7 @@ import signal
 import sys
 from collections import deque
 from collections.abc import Callable
+from enum import IntEnum
 from typing import Any
 
 import structlog
@@ -39,6 +40,7 @@ from cellctl.contract import (
     State,
     StatusBit,
 )
+from cellctl.faults import FaultCode
 from cellctl.io.plc_modbus import StatusBlock
 
 log = structlog.get_logger()
@@ -191,6 +193,17 @@ class PlcSim:
     async def wait_state(self, state: int, timeout: float) -> None:
         await self._until(lambda: self.status().state == state, timeout, f"state {state}")
 
+    async def show_status(self, say: Callable[[str], object], period: float = 0.05) -> None:
+        """Say the status block (`describe`) whenever cellctl changes it, as a PLC's
+        display would: state, fault, the status bits by name, cycles."""
+        shown = ""
+        while True:
+            text = describe(self.status())
+            if text != shown:
+                shown = text
+                say(text)
+            await asyncio.sleep(period)
+
     # -- the operator ------------------------------------------------------------------------
 
     async def operate(self, valve_code: int = 1, pace: float = 1.0, cycles: int = 0,
@@ -276,6 +289,24 @@ class PlcSim:
         return None
 
 
+def describe(block: StatusBlock) -> str:
+    """`state Calibrated, fault 0, cycles 2: READY CALIBRATED RECORDING_OK ...`: the bits
+    set by name; a link or the recording that is not ok is named with `!`."""
+    names = [b.name for b in StatusBit if block.status & b and b.name]
+    missing = [f"!{b.name}" for b in (StatusBit.RECORDING_OK, StatusBit.ROBOT_LINK_OK,
+                                      StatusBit.MOCAP_LINK_OK) if not block.status & b]
+    state, fault = _name(State, block.state), _name(FaultCode, block.fault_code)
+    return (f"state {state}, fault {block.fault_code} {fault}, cycles {block.cycle_count}: "
+            + " ".join([*names, *missing]))
+
+
+def _name(enum: type[IntEnum], value: int) -> str:
+    try:
+        return enum(value).name
+    except ValueError:
+        return str(value)
+
+
 # -- `cellctl sim plc` ---------------------------------------------------------------------
 
 
@@ -291,6 +322,8 @@ def add_cli(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--pace", type=float, default=1.0,
                         help="seconds the operator takes between steps (default 1.0)")
     parser.add_argument("--cycles", type=int, default=0, help="welds to do, 0 = forever")
+    parser.add_argument("--quiet", action="store_true",
+                        help="do not print the status block when cellctl changes it")
     parser.add_argument("--no-operator", action="store_true",
                         help="only serve registers and heartbeat; no operator script")
 
@@ -319,6 +352,8 @@ async def _serve(sim: PlcSim, args: argparse.Namespace) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, stop.set)
     tasks: list[asyncio.Task[Any]] = [asyncio.create_task(stop.wait())]
+    if not args.quiet:
+        tasks.append(asyncio.create_task(sim.show_status(lambda text: print(text, flush=True))))
     if not args.no_operator:
         tasks.append(asyncio.create_task(sim.operate(args.valve_code, args.pace, args.cycles)))
     try:
