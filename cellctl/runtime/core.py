@@ -58,8 +58,9 @@ COMMAND_INPUTS: dict[Command, Callable[[CommandEdge], states.Input]] = {
 }
 #: how long `close` waits for the ACK of a shutdown STOP
 STOP_ACK_WAIT = 0.5
-#: how often the recorder's health and the links are looked at (attribute reads, no I/O)
-HEALTH_PERIOD = 0.1
+#: how often the recorder's health and the links are looked at (attribute reads, no I/O;
+#: a command edge and a robot link change look at once, so this only paces the bits)
+HEALTH_PERIOD = 0.25
 #: the PLC commands' triggers: an ignored one is logged at info, other inputs at debug
 COMMAND_TRIGGERS = frozenset(t.trigger for t in (
     states.StartCmd, states.WeldDoneCmd, states.ResetCmd, states.CalibrateCmd))
