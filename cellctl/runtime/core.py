@@ -39,7 +39,7 @@ from cellctl.io.plc_modbus import (
     StatusBlock,
 )
 from cellctl.io.robot import Motion, RobotClient, RobotLost
-from cellctl.record import Recorder, RunMetadata
+from cellctl.record import Recorder, RecorderState, RunMetadata
 from cellctl.runtime.activities import Activities, MotionGate
 from cellctl.runtime.journal import SEQUENCE_FILE, CycleJournal, IdSequence
 from cellctl.runtime.supervisor import Supervisor
@@ -175,7 +175,8 @@ class CellRuntime:
         self._inbox: deque[states.Input] = deque()
         self._feeding = False
         self._closing = False
-        self._health: states.HealthChanged | None = None
+        #: what `_check_health` last fed: the recorder's state, the robot and mocap links
+        self._health: tuple[RecorderState, bool, bool] | None = None
 
     def _load_calibration(self, path: Path) -> Calibration | None:
         calibration, why = load_calibration(path, self.cfg)
@@ -266,21 +267,18 @@ class CellRuntime:
     def _check_health(self) -> None:
         """Show the machine the recorder's health and the links when one changed."""
         recording = self.journal.recording_health
-        now = states.HealthChanged(recording_ok=recording.ok, robot_link=self.robot.connected,
-                                   mocap_link=self.mocap.connected,
-                                   recording_reason=recording.reason)
-        last = self._health
-        if last is not None and (last.recording_ok, last.robot_link, last.mocap_link) == (
-                now.recording_ok, now.robot_link, now.mocap_link):
+        now = (recording.state, self.robot.connected, self.mocap.connected)
+        last, self._health = self._health, now
+        if now == last:
             return
-        self._health = now
-        if last is None or last.recording_ok != now.recording_ok:
-            if now.recording_ok:
+        if last is None or last[0] is not recording.state:
+            if recording.ok:
                 log.info("recording_ok")
             else:
-                log.warning("recording_not_ok", reason=now.recording_reason,
+                log.warning("recording_not_ok", reason=recording.reason,
                             state=recording.state.value, required=self.cfg.recording.required)
-        self._feed(now)
+        self._feed(states.HealthChanged(recording_ok=recording.ok, robot_link=now[1],
+                                        mocap_link=now[2], recording_reason=recording.reason))
 
     def _feed(self, inp: states.Input) -> None:
         """Apply an input and everything it sets off; re-entrant calls are queued in order."""

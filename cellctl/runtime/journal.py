@@ -222,10 +222,8 @@ class CycleJournal:
     # --- runs ------------------------------------------------------------------------------
 
     def begin_cycle(self, number: int, valve_code: int) -> None:
-        self._begin_run("cycle")
-        assert self.run is not None
         self._health_at_begin = self.recorder.health
-        self.cycle = OpenCycle(self.run, number, valve_code)
+        self.cycle = OpenCycle(self._begin_run("cycle"), number, valve_code)
         self.cycle.enter(PHASES[State.Measuring], time.monotonic())
         log.info("cycle_started", valve_code=valve_code, number=number)
 
@@ -237,9 +235,10 @@ class CycleJournal:
     def begin_calibration(self) -> None:
         self._begin_run("calibration")
 
-    def _begin_run(self, kind: RunKind) -> None:
+    def _begin_run(self, kind: RunKind) -> RunId:
         self.run = self._ids.new_id(kind)
         self._run_fault, self._result_recorded, self._aborted = None, False, ""
+        return self.run
 
     def end_calibration(self) -> None:
         """The calibration activity is over (answered or cancelled): closes at `settle()`."""
