@@ -18,7 +18,7 @@ from cellctl.faults import CellFault, FaultCode
 from cellctl.io.backoff import Backoff
 from cellctl.io.mocap import MarkerFrame
 from cellctl.io.robot import Motion
-from cellctl.record import Recorder, RunMetadata, schemas
+from cellctl.record import Recorder, RecorderState, RunMetadata, schemas
 from cellctl.record.reader import RecordingReader
 from cellctl.runtime.activities import Activities, MotionGate
 from cellctl.runtime.journal import CycleJournal, IdSequence, RunId
@@ -194,6 +194,53 @@ async def test_the_gate_withholds_a_motion_without_the_plc_or_a_safety_bit(
             await motion
         assert err.value.code == code and "withheld" in err.value.reason
     assert robot.sent == [] and sent == []
+
+
+@pytest.mark.parametrize("required", [True, False])
+async def test_the_gate_withholds_a_move_while_the_recorder_is_short_of_space(
+        cfg: CellConfig, tmp_path: Path, required: bool) -> None:
+    """A reserve no disk has: the recorder writes, but its free-space check says LOW_SPACE
+    at the open; a required recording withholds every MOVE, never a HOME."""
+    low = CycleJournal(Recorder(tmp_path / "logs", RunMetadata.for_run(""), reserve_bytes=2**62),
+                       IdSequence(tmp_path / "sequence.json"))
+    low.open()
+    try:
+        health = low.recording_health
+        assert health.state is RecorderState.LOW_SPACE and health.writing and not health.ok
+        robot = FakeRobot()
+        sent: list[Oat | None] = []
+        gate = MotionGate(FakePlc(), robot, low, lambda motion, oat: sent.append(oat),
+                          recording_required=required)
+        if required:
+            with pytest.raises(CellFault) as err:
+                gate.send("move", OAT)
+            assert err.value.code == FaultCode.RECORDING_FAILED
+            assert "MOVE withheld" in err.value.reason and "below the reserve" in err.value.reason
+        else:
+            gate.send("move", OAT)
+        gate.send("home", None)
+        assert robot.sent == (["HOME"] if required else ["MOVE", "HOME"])
+    finally:
+        low.close()
+
+
+async def test_an_aborted_window_is_recorded_with_its_run(
+        cfg: CellConfig, journal: CycleJournal) -> None:
+    """The run ends (a fault cancelled the collecting task) before the window closes: its
+    frames and the calibration's end are recorded under its id; the late close adds none."""
+    journal.begin_calibration()
+    frames = journal.open_window("calibration")
+    frames += [MarkerFrame(i, float(i), float(i), np.zeros((4, 3))) for i in range(3)]
+    journal.fault(FaultCode.GUARD_OPEN, "GUARD_OK fell", State.Idle, latched=True)
+    journal.end_calibration()
+    journal.settle()
+    journal.close_window(frames)  # the cancelled task's finally, later
+    run = [m for m in read(journal, schemas.MOCAP)]
+    assert len(run) == 3 and len({m["cycle_id"] for m in run}) == 1
+    assert str(run[0]["cycle_id"]).endswith("-calibration")
+    results = [m for m in read(journal, schemas.CALIBRATION) if m["event"] == "result"]
+    assert results == [{"cycle_id": run[0]["cycle_id"], "event": "result", "calibration": None,
+                        "error": "GUARD_OPEN: GUARD_OK fell"}]
 
 
 @pytest.mark.parametrize(("pose", "at_home"), [
