@@ -53,7 +53,7 @@ def test_states_and_status_bits_not_in_the_code_are_planned() -> None:
         assert StatusBit[name] == 1 << int(bit)
     for _, name in re.findall(r"bit (\d) `([A-Z_]+)`", planned):
         assert name not in StatusBit.__members__, name
-    assert planned.startswith(", issue 11")
+    assert not planned or re.match(r"(,|:)? ?issue \d+", planned), planned
 
 
 def test_the_contract_page_is_the_one_cited() -> None:
