@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import statistics
+import sys
 import tempfile
 import threading
 import time
@@ -26,9 +27,12 @@ from typing import Any
 import numpy as np
 from mcap.reader import make_reader
 
+from cellctl.audit.replay import replay
 from cellctl.record import Recorder, RunMetadata
-from cellctl.record.replay import replay
-from cellctl.record.synthetic import Outcome, SyntheticCell, example_config
+
+# the synthetic cell is a test fixture (tests/synthetic.py), not part of the package
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from synthetic import Outcome, SyntheticCell, example_config
 
 
 def _metadata() -> RunMetadata:

@@ -21,16 +21,16 @@ from mcap.data_stream import ReadDataStream
 from mcap.reader import make_reader
 from mcap.records import Chunk, Message
 from mcap.stream_reader import breakup_chunk
+from synthetic import SyntheticCell, example_config
 
+from cellctl.audit.replay import replay
+from cellctl.audit.verify import Verdict
 from cellctl.config import CellConfig
 from cellctl.record import Recorder, RunMetadata, schemas
 from cellctl.record import reader as reader_module
 from cellctl.record.info import file_info
 from cellctl.record.reader import RecordingReader
 from cellctl.record.recover import recover
-from cellctl.record.replay import replay
-from cellctl.record.synthetic import SyntheticCell, example_config
-from cellctl.record.verify import Verdict
 from cellctl.record.writer import encode, file_name, recording_files
 from cellctl.transform import Transform
 
@@ -395,15 +395,16 @@ def test_nan_markers_are_recorded_as_null_and_read_back_as_nan(tmp_path: Path,
                              np.array([[1.0, np.nan, 3.0], [np.inf, 5.0, 6.0]]))
     (msg,) = RecordingReader(recorder.path, topics={schemas.MOCAP})
     assert msg.json()["markers"] == [[1.0, None, 3.0], [None, 5.0, 6.0]]
-    from cellctl.record.cycles import frame_array
+    from cellctl.audit.cycles import frame_array
     assert np.isnan(frame_array(msg.json()["markers"])[0, 1])
 
 
 CHILD = textwrap.dedent("""
     import sys, time
     from pathlib import Path
+    sys.path.insert(0, sys.argv[2])  # tests/, for the synthetic cell
     from cellctl.record import Recorder, RunMetadata
-    from cellctl.record.synthetic import SyntheticCell, example_config
+    from synthetic import SyntheticCell, example_config
     config = example_config()
     recorder = Recorder(Path(sys.argv[1]), RunMetadata.for_run(config.config_text,
                                                                config.recipes_json()))
@@ -423,7 +424,8 @@ def test_kill_9_mid_cycle_loses_only_that_cycle(tmp_path: Path) -> None:
     script = tmp_path / "child.py"
     script.write_text(CHILD)
     log_dir = tmp_path / "logs"
-    proc = subprocess.Popen([sys.executable, str(script), str(log_dir)], stdout=subprocess.PIPE,
+    proc = subprocess.Popen([sys.executable, str(script), str(log_dir),
+                             str(Path(__file__).resolve().parent)], stdout=subprocess.PIPE,
                             stderr=subprocess.DEVNULL, text=True)
     watchdog = threading.Timer(60.0, proc.kill)  # never hang the suite
     watchdog.start()

@@ -14,14 +14,14 @@ from typing import Any
 
 import numpy as np
 import pytest
+from synthetic import SyntheticCell, example_config
 
+from cellctl.audit.replay import Filters, expand_paths, replay
+from cellctl.audit.verify import Verdict
 from cellctl.cli import main
 from cellctl.config import CellConfig
 from cellctl.faults import CalibrationInvalid
 from cellctl.record import Recorder, RunMetadata
-from cellctl.record.replay import Filters, expand_paths, replay
-from cellctl.record.synthetic import SyntheticCell, example_config
-from cellctl.record.verify import Verdict
 from cellctl.solver import calibrate
 
 

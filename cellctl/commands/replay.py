@@ -15,7 +15,7 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any
 
-from cellctl.record.replay import Filters, expand_paths, replay, table, to_csv, to_json, totals
+from cellctl.audit.replay import Filters, expand_paths, replay, table, to_csv, to_json, totals
 
 
 def register(subparsers: Any) -> None:

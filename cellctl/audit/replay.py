@@ -2,7 +2,7 @@
 
 Files are read in name order (the recorder's names sort by time) through the
 tolerant reader, cycles are assembled across file splits, filtered, and verified
-in batches (cellctl.record.verify). The result fails (`ok` False) on any
+in batches (cellctl.audit.verify). The result fails (`ok` False) on any
 mismatch or unverifiable cycle, any damaged file, or any unreadable message;
 a file that merely ends without a footer (a crash) does not fail it by itself.
 """
@@ -20,10 +20,10 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any
 
+from cellctl.audit.cycles import Assembler, CycleRecord, FileContext
+from cellctl.audit.verify import FAILING, Check, Verdict, Verifier
 from cellctl.record import schemas
-from cellctl.record.cycles import Assembler, CycleRecord, FileContext
 from cellctl.record.reader import ReadReport, RecordingReader
-from cellctl.record.verify import FAILING, Check, Verdict, Verifier
 from cellctl.record.writer import FILE_SUFFIX, recording_files
 
 #: the topics a replay needs; the others are skipped unread

@@ -3,7 +3,9 @@
 Records what the runtime records for a calibration and for production cycles
 (ok, markers invalid, out of limits, e-stop while moving), so the tests, the
 bench and anyone trying Foxglove or `cellctl replay` get a faithful file.
-`python -m cellctl.record.synthetic DIR [CYCLES]` writes one.
+`python tests/synthetic.py DIR [CYCLES]` writes one. A test fixture, not part of
+the package: the tests import it as `synthetic` (pytest puts tests/ on the path),
+bench/record.py puts tests/ on the path itself.
 """
 
 from __future__ import annotations
@@ -166,7 +168,7 @@ def example_config() -> CellConfig:
 
 def main(argv: list[str]) -> int:
     if not argv:
-        print("usage: python -m cellctl.record.synthetic DIR [CYCLES]", file=sys.stderr)
+        print("usage: python tests/synthetic.py DIR [CYCLES]", file=sys.stderr)
         return 2
     config = example_config()
     outcomes: tuple[Outcome, ...] = ("ok",) * 7 + ("markers", "limits", "estop")

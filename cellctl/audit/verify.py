@@ -28,9 +28,9 @@ from typing import Any
 
 import numpy as np
 
+from cellctl.audit.cycles import CycleRecord, Frame
 from cellctl.config import CellConfig, ConfigError, Recipe
 from cellctl.faults import CellFault, FaultCode, NotCalibrated, OutOfLimits, UnknownRecipe
-from cellctl.record.cycles import CycleRecord, Frame
 from cellctl.solver import Calibration, calibrate, check_limits, resolve_batch, solve_cycle
 from cellctl.transform import FloatArray, Transform, rotation_angles_deg
 
