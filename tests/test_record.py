@@ -31,7 +31,8 @@ from cellctl.record import reader as reader_module
 from cellctl.record.info import file_info
 from cellctl.record.reader import RecordingReader
 from cellctl.record.recover import recover
-from cellctl.record.writer import encode, file_name, recording_files
+from cellctl.record.rotation import file_name, recording_files
+from cellctl.record.writer import encode
 from cellctl.transform import Transform
 
 

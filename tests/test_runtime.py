@@ -26,7 +26,7 @@ from cellctl.io.robot import RobotClient
 from cellctl.logs import configure_logging
 from cellctl.record import schemas
 from cellctl.record.reader import RecordingReader
-from cellctl.record.writer import recording_files
+from cellctl.record.rotation import recording_files
 from cellctl.runtime import CellRuntime
 from cellctl.states import State
 from cellctl.systemd import Notifier, WatchdogFeeder

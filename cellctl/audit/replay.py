@@ -24,7 +24,7 @@ from cellctl.audit.cycles import Assembler, CycleRecord, FileContext
 from cellctl.audit.verify import FAILING, Check, Verdict, Verifier
 from cellctl.record import schemas
 from cellctl.record.reader import ReadReport, RecordingReader
-from cellctl.record.writer import FILE_SUFFIX, recording_files
+from cellctl.record.rotation import FILE_SUFFIX, recording_files
 
 #: the topics a replay needs; the others are skipped unread
 REPLAY_TOPICS = frozenset({schemas.MOCAP, schemas.SOLUTION, schemas.CALIBRATION,

@@ -7,8 +7,8 @@ writer thread takes the queue in batches (woken at once by a cycle end, else
 every `_COALESCE_SECONDS` while events arrive; with the queue empty it sleeps to its
 flush tick and the next event wakes it), encodes JSON (orjson), adds the derived Foxglove
 messages, finishes a zstd chunk at every cycle end and at least every
-`flush_seconds` (fsync at cycle ends), splits files by size and age and deletes
-the oldest beyond the retention limits (a number of files, and bytes in all).
+`flush_seconds` (fsync at cycle ends), and splits files and deletes old ones as the
+rules of cellctl.record.rotation say.
 """
 
 from __future__ import annotations
@@ -37,15 +37,12 @@ from mcap.writer import CompressionType, Writer
 from cellctl import __version__
 from cellctl.record import foxglove, schemas
 from cellctl.record.metadata import RunMetadata
+from cellctl.record.rotation import Retention, Rotation, file_name, prune
 from cellctl.transform import Oat
 
 log = structlog.get_logger()
 
 MiB = 1024 * 1024
-FILE_PREFIX = "cellctl-"
-FILE_SUFFIX = ".mcap"
-#: a split that is due waits for the cycle in progress, but not beyond this factor
-_SPLIT_OVERRUN = 1.25
 _RETRY_OPEN_SECONDS = 5.0
 _DROP_LOG_SECONDS = 5.0
 #: the writer takes the queue at most this often, so that a stream of frames does not wake
@@ -67,16 +64,6 @@ class RecorderStats:
     dropped: int = 0  #: events lost: queue full, recorder closed, or no file to write to
     files: int = 0    #: files opened
     errors: int = 0   #: write errors (disk full, permissions...)
-
-
-def file_name(t: datetime) -> str:
-    """`cellctl-20250102T030405.678Z.mcap`: UTC, so names sort by time."""
-    return f"{FILE_PREFIX}{t:%Y%m%dT%H%M%S}.{t.microsecond // 1000:03d}Z{FILE_SUFFIX}"
-
-
-def recording_files(log_dir: Path) -> list[Path]:
-    """The recorder's files in `log_dir`, oldest first."""
-    return sorted(log_dir.glob(f"{FILE_PREFIX}*{FILE_SUFFIX}"))
 
 
 def _oat_dict(oat: Oat | Sequence[float] | dict[str, float] | None) -> dict[str, float] | None:
@@ -206,15 +193,12 @@ class Recorder:
         chunk_bytes: int = 1 * MiB,
         markers_hz: float = 20.0,
     ) -> None:
-        if split_bytes <= 0 or split_seconds <= 0 or retention_files < 1 or queue_size < 1:
-            raise ValueError("split_bytes, split_seconds, retention_files and queue_size "
-                             "must be positive")
+        if queue_size < 1:
+            raise ValueError("queue_size must be positive")
         self._log_dir = Path(log_dir)
         self._metadata = metadata
-        self._split_bytes = split_bytes
-        self._split_seconds = split_seconds
-        self._retention = retention_files
-        self._retention_bytes = retention_bytes
+        self._rotation = Rotation(split_bytes, split_seconds)
+        self._retention = Retention(retention_files, retention_bytes)
         self._flush_seconds = flush_seconds
         self._chunk_bytes = chunk_bytes
         #: /markers is a view for people: at most this rate per window (<= 0: every frame)
@@ -497,13 +481,8 @@ class Recorder:
 
     def _maybe_split(self, now: float) -> None:
         f = self._file
-        if f is None:
-            return
-        size, age = f.size(), now - f.opened
-        due = size >= self._split_bytes or age >= self._split_seconds
-        overdue = (size >= _SPLIT_OVERRUN * self._split_bytes
-                   or age >= _SPLIT_OVERRUN * self._split_seconds)
-        if due and (self._open_cycle is None or overdue):
+        if f is not None and self._rotation.due(f.size(), now - f.opened,
+                                                cycle_open=self._open_cycle is not None):
             self._close_file()
             self._open_file()
 
@@ -531,7 +510,8 @@ class Recorder:
                 self._file.add(schemas.TF, time.time_ns(),
                                encode(foxglove.frame_transforms(time.time_ns(), frames)))
                 self.stats.written += 1
-        self._prune()
+        # only now that the new file is open: a failed open deletes nothing
+        prune(self._log_dir, path, self._retention, open_reserve=self._rotation.split_bytes)
 
     def _close_file(self) -> None:
         f, self._file = self._file, None
@@ -565,33 +545,6 @@ class Recorder:
             with contextlib.suppress(OSError):
                 f.stream.close()
         self._retry_open = time.monotonic() + _RETRY_OPEN_SECONDS
-
-    def _prune(self) -> None:
-        """Delete the oldest closed files beyond `retention_files` (the open one counts),
-        then while they and the open file, counted at its split size, would take more
-        than `retention_bytes`."""
-        files = [p for p in recording_files(self._log_dir) if p != self.path]
-        excess = max(0, len(files) + 1 - self._retention)
-        doomed, kept = files[:excess], files[excess:]
-        if self._retention_bytes is not None:
-            sizes = [_size(p) for p in kept]
-            total = sum(sizes) + self._split_bytes
-            while kept and total > self._retention_bytes:
-                doomed.append(kept.pop(0))
-                total -= sizes.pop(0)
-        for old in doomed:
-            try:
-                old.unlink()
-                log.info("recording deleted (retention)", path=str(old))
-            except OSError as err:
-                log.warning("cannot delete an old recording", path=str(old), error=str(err))
-
-
-def _size(path: Path) -> int:
-    try:
-        return path.stat().st_size
-    except OSError:  # gone meanwhile
-        return 0
 
 
 def _with_calibration(metadata: RunMetadata, calibration: dict[str, Any] | None) -> RunMetadata:
