@@ -29,10 +29,10 @@ from cellctl.config import CellConfig
 from cellctl.record import Recorder, RunMetadata, schemas
 from cellctl.record import reader as reader_module
 from cellctl.record.info import file_info
+from cellctl.record.payloads import encode
 from cellctl.record.reader import RecordingReader
 from cellctl.record.recover import recover
 from cellctl.record.rotation import file_name, recording_files
-from cellctl.record.writer import encode
 from cellctl.transform import Transform
 
 
@@ -396,7 +396,7 @@ def test_nan_markers_are_recorded_as_null_and_read_back_as_nan(tmp_path: Path,
                              np.array([[1.0, np.nan, 3.0], [np.inf, 5.0, 6.0]]))
     (msg,) = RecordingReader(recorder.path, topics={schemas.MOCAP})
     assert msg.json()["markers"] == [[1.0, None, 3.0], [None, 5.0, 6.0]]
-    from cellctl.audit.cycles import frame_array
+    from cellctl.record.payloads import frame_array
     assert np.isnan(frame_array(msg.json()["markers"])[0, 1])
 
 

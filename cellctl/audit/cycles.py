@@ -1,6 +1,7 @@
 """Cycles out of the message stream: everything recorded under one cycle id, together.
 
-Messages carry their cycle id; a production cycle ends with its summary
+Messages are decoded to their topic's type (cellctl.record.payloads) and carry their
+cycle id; a production cycle ends with its summary
 (`/cell/cycle`), a calibration with its result (`/calibration`, event "result").
 A cycle is handed out once it has ended and the next one has begun, or the input
 ends, so late robot lines of a cycle still land in it, and memory stays bounded
@@ -15,12 +16,18 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any, ClassVar
 
-import numpy as np
-
 from cellctl.config import CellConfig, ConfigError
-from cellctl.record import schemas
+from cellctl.record import payloads, schemas
 from cellctl.record.metadata import RunMetadata
-from cellctl.record.reader import RecordedMessage, loads
+from cellctl.record.payloads import (
+    CalibrationEvent,
+    CycleSummary,
+    Fault,
+    FaultInfo,
+    Motion,
+    Solution,
+)
+from cellctl.record.reader import RecordedMessage
 from cellctl.transform import FloatArray
 
 #: a recorded frame, (N, 3) mm; a null (non-finite) coordinate is NaN
@@ -65,13 +72,13 @@ class CycleRecord:
     active_calibration: dict[str, Any] | None
     measure: list[Frame] = field(default_factory=list)
     calibration_frames: list[Frame] = field(default_factory=list)
-    solution: dict[str, Any] | None = None  #: the /solver/solution message
-    calibration_result: dict[str, Any] | None = None  #: the /calibration "result" message
-    motions: list[dict[str, Any]] = field(default_factory=list)
+    solution: Solution | None = None  #: the /solver/solution message
+    calibration_result: CalibrationEvent | None = None  #: the /calibration "result" message
+    motions: list[Motion] = field(default_factory=list)
     tx: list[str] = field(default_factory=list)
     rx: list[str] = field(default_factory=list)
-    faults: list[dict[str, Any]] = field(default_factory=list)
-    summary: dict[str, Any] | None = None
+    faults: list[Fault] = field(default_factory=list)
+    summary: CycleSummary | None = None
 
     @property
     def is_calibration(self) -> bool:
@@ -85,7 +92,7 @@ class CycleRecord:
     @property
     def started(self) -> float:
         """Start as epoch seconds: the summary's, else the first message's."""
-        value = (self.summary or {}).get("started")
+        value = self.summary.get("started") if self.summary is not None else None
         if isinstance(value, int | float):
             return float(value)
         if isinstance(value, str):
@@ -97,41 +104,51 @@ class CycleRecord:
 
     @property
     def valve_code(self) -> int | None:
-        code = (self.summary or {}).get("valve_code")
+        code = self.summary.get("valve_code") if self.summary is not None else None
         if code is None and self.solution is not None:
-            code = self.solution.get("valve_code")
-        return int(code) if isinstance(code, int | float) else None
+            code = self.solution["valve_code"]
+        return code
 
     @property
-    def fault(self) -> dict[str, Any] | None:
-        found = (self.summary or {}).get("fault")
-        if isinstance(found, dict):
+    def fault(self) -> FaultInfo | None:
+        found = self.summary.get("fault") if self.summary is not None else None
+        if found is not None:
             return found
         if self.faults:
-            return self.faults[0]
-        error = (self.calibration_result or {}).get("error")
+            first = self.faults[0]
+            return {"code": first["code"], "name": first["name"], "reason": first["reason"]}
+        error = self.calibration_result["error"] if self.calibration_result else None
         if error:
-            name, _, reason = str(error).partition(": ")
+            name, _, reason = error.partition(": ")
             return {"name": name, "reason": reason}
         return None
 
     @property
     def fault_code(self) -> int | None:
         fault = self.fault
-        code = fault.get("code") if fault else None
-        return int(code) if isinstance(code, int | float) else None
+        return fault.get("code") if fault else None
+
+    @property
+    def fault_name(self) -> str | None:
+        fault = self.fault
+        return fault["name"] if fault else None
+
+    @property
+    def solved(self) -> dict[str, Any]:
+        """The solver's output recorded (CycleSolution.to_dict()); {} without a solution."""
+        return self.solution["solution"] if self.solution is not None else {}
 
     @property
     def result(self) -> str:
         if self.summary is not None:
-            return str(self.summary.get("result", "?"))
+            return self.summary["result"]
         if self.calibration_result is not None:
-            return "fault" if self.calibration_result.get("error") else "ok"
+            return "fault" if self.calibration_result["error"] else "ok"
         return "incomplete"
 
-    def move(self) -> dict[str, Any] | None:
+    def move(self) -> Motion | None:
         """The MOVE sent (the first: a cycle never resumes a motion)."""
-        return next((m for m in self.motions if m.get("kind") == "move"), None)
+        return next((m for m in self.motions if m["kind"] == "move"), None)
 
 
 class Assembler:
@@ -154,28 +171,28 @@ class Assembler:
     def feed(self, msg: RecordedMessage) -> Sequence[CycleRecord]:
         """Add one message; returns the cycles it completes (mostly none).
 
-        Raises ValueError (or KeyError, TypeError) on a message that does not decode.
+        Raises ValueError on a message that does not decode to its topic's type.
         """
         assert self.context is not None, "start_file first"
-        topic, data = msg.topic, msg.data
-        if topic == schemas.ROBOT_LINES and (b'"line":"PING' in data or b'"line":"PONG' in data):
+        topic = msg.topic
+        codec = _CODECS.get(topic)
+        if codec is None:
             return _NONE
-        if topic == schemas.TRANSITION and b'"trigger":"start"' not in data:
-            return _NONE  # only a cycle's START transition matters here
-        d = loads(data)
-        if type(d) is not dict:
-            raise ValueError("not a JSON object")
-        if topic == schemas.SOLUTION:
-            for key in ("recipe", "calibration"):
-                if key in d:
-                    d[key] = self._share(d[key])
-        elif topic == schemas.CALIBRATION and d.get("event") == "active":
-            self.active_calibration = d.get("calibration")
+        d = codec.decode(msg.data)
+        if topic == schemas.TRANSITION:
+            if d["trigger"] != "start":
+                return _NONE  # only a cycle's START transition matters here
+        elif topic == schemas.ROBOT_LINES:
+            if d["line"].startswith(_KEEPALIVE):
+                return _NONE
+        elif topic == schemas.SOLUTION:
+            d["recipe"] = self._share(d["recipe"])
+            d["calibration"] = self._share(d["calibration"])
+        elif topic == schemas.CALIBRATION and d["event"] == "active":
+            self.active_calibration = d["calibration"]
         cycle_id = d.get("cycle_id")
         if cycle_id is None:
             return _NONE
-        if type(cycle_id) is not str:
-            cycle_id = str(cycle_id)
         begins = topic == schemas.TRANSITION  # a START (the only transitions let through)
         cycle = self.open.get(cycle_id)
         ended: Sequence[CycleRecord] = _NONE
@@ -223,32 +240,30 @@ class Assembler:
 
 _NONE: tuple[CycleRecord, ...] = ()
 _SHARED = 32
+#: the audit's topics, decoded; the others are skipped
+_CODECS: dict[str, payloads.Codec[Any]] = {c.topic: c for c in (
+    payloads.MOCAP, payloads.SOLUTION, payloads.CALIBRATION, payloads.ROBOT_LINES,
+    payloads.ROBOT_MOTION, payloads.FAULT, payloads.CYCLE, payloads.TRANSITION)}
+#: the topics the assembler reads: a reader can skip the others unread
+TOPICS = frozenset(_CODECS)
+#: link keep-alive lines: not part of what a cycle did
+_KEEPALIVE = ("PING", "PONG")
 
 
-def frame_array(markers: Any) -> Frame:
-    """A recorded `markers` list as (N, 3), null coordinates as NaN; ValueError when it
-    is not a list of [x, y, z]."""
-    frame = np.array(markers, dtype=float)
-    if frame.ndim != 2 or frame.shape[1] != 3:
-        if frame.size:
-            raise ValueError(f"markers of shape {frame.shape}, not (N, 3)")
-        frame = frame.reshape(0, 3)
-    return frame
-
-
-def _add(cycle: CycleRecord, topic: str, d: dict[str, Any]) -> None:
+def _add(cycle: CycleRecord, topic: str, d: Any) -> None:
+    """Put a decoded message (of `topic`'s type) where its cycle keeps it."""
     if topic == schemas.MOCAP:
-        frames = cycle.measure if d.get("window") == "measure" else cycle.calibration_frames
-        frames.append(frame_array(d["markers"]))
+        frames = cycle.measure if d["window"] == "measure" else cycle.calibration_frames
+        frames.append(d["markers"])
     elif topic == schemas.SOLUTION:
         cycle.solution = d
     elif topic == schemas.ROBOT_MOTION:
         cycle.motions.append(d)
     elif topic == schemas.ROBOT_LINES:
-        (cycle.tx if d.get("direction") == "tx" else cycle.rx).append(str(d.get("line", "")))
+        (cycle.tx if d["direction"] == "tx" else cycle.rx).append(d["line"])
     elif topic == schemas.FAULT:
         cycle.faults.append(d)
     elif topic == schemas.CYCLE:
         cycle.summary = d
-    elif topic == schemas.CALIBRATION and d.get("event") == "result":
+    elif topic == schemas.CALIBRATION and d["event"] == "result":
         cycle.calibration_result = d

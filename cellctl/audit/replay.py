@@ -20,16 +20,12 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any
 
-from cellctl.audit.cycles import Assembler, CycleRecord, FileContext
+from cellctl.audit.cycles import TOPICS, Assembler, CycleRecord, FileContext
 from cellctl.audit.verify import FAILING, Check, Verdict, Verifier
-from cellctl.record import schemas
+from cellctl.record.payloads import FaultInfo
 from cellctl.record.reader import ReadReport, RecordingReader
 from cellctl.record.rotation import FILE_SUFFIX, recording_files
 
-#: the topics a replay needs; the others are skipped unread
-REPLAY_TOPICS = frozenset({schemas.MOCAP, schemas.SOLUTION, schemas.CALIBRATION,
-                           schemas.ROBOT_LINES, schemas.ROBOT_MOTION, schemas.FAULT,
-                           schemas.CYCLE, schemas.TRANSITION})
 _BATCH = 512
 _RESULT_WIDTH = 60
 
@@ -126,30 +122,31 @@ def _replies(rx: list[str]) -> str:
     return " ".join(parts + [line for line in rx if line.startswith("ERR")]) or "-"
 
 
-def _fault_text(fault: dict[str, Any] | None) -> str:
+def _fault_text(fault: FaultInfo | None) -> str:
     if not fault:
         return ""
     code = fault.get("code")
-    head = f"{code} {fault.get('name', '')}" if code is not None else str(fault.get("name", ""))
-    return f"{head.strip()}: {fault.get('reason', '')}".rstrip(": ")
+    head = f"{code} {fault['name']}" if code is not None else fault["name"]
+    return f"{head.strip()}: {fault['reason']}".rstrip(": ")
 
 
 def audit_row(cycle: CycleRecord, check: Check) -> AuditRow:
     if cycle.is_calibration:
-        calibration = (cycle.calibration_result or {}).get("calibration") or {}
+        result = cycle.calibration_result
+        calibration = (result["calibration"] if result else None) or {}
         rms, frames = calibration.get("rms_mm"), cycle.calibration_frames
     else:
-        rms = ((cycle.solution or {}).get("solution") or {}).get("rms_mm")
+        rms = cycle.solved.get("rms_mm")
         frames = cycle.measure
     move = cycle.move()
-    phases = (cycle.summary or {}).get("phases") or {}
+    phases = (cycle.summary.get("phases") if cycle.summary else None) or {}
     return AuditRow(
         cycle_id=cycle.cycle_id,
         file=cycle.context.path.name,
         started=cycle.started,
         kind="calibration" if cycle.is_calibration else "cycle",
         valve_code=cycle.valve_code,
-        phases={str(k): float(v) for k, v in phases.items() if isinstance(v, int | float)},
+        phases={k: float(v) for k, v in phases.items()},
         frames=len(frames),
         markers=_markers_seen(frames),
         rms_mm=float(rms) if isinstance(rms, int | float) and math.isfinite(rms) else None,
@@ -185,7 +182,7 @@ def replay(paths: Sequence[Path | str], filters: Filters | None = None, *, full:
 
     feed = assembler.feed
     for index, path in enumerate(map(Path, paths)):
-        reader = RecordingReader(path, topics=REPLAY_TOPICS)
+        reader = RecordingReader(path, topics=TOPICS)
         started = False
         for batch in reader.batches():  # a chunk at a time: a cycle's messages, mostly
             if not started:  # metadata records precede the first message

@@ -132,10 +132,10 @@ class Verifier:
             config = cycle.context.config()
         except ConfigError as err:
             return Verdict.UNVERIFIABLE, f"no config to re-solve with: {err}"
-        recorded = cycle.solution or {}
+        recorded = cycle.solution
         recipe: Recipe | None = None
         recipe_key = ""
-        if recorded.get("recipe"):
+        if recorded is not None and recorded["recipe"]:
             recipe_key = self._key(recorded["recipe"])
             if recipe_key not in self._recipes:
                 try:
@@ -149,7 +149,7 @@ class Verifier:
         elif cycle.valve_code is not None:
             recipe = config.recipe(cycle.valve_code)
             recipe_key = f"table:{cycle.valve_code}"
-        cal_dict = recorded.get("calibration") or cycle.active_calibration
+        cal_dict = (recorded["calibration"] if recorded else None) or cycle.active_calibration
         calibration: Calibration | CellFault | None = None
         cal_key = ""
         if cal_dict is not None:
@@ -171,8 +171,8 @@ def _precheck(cycle: CycleRecord) -> Check | None:
     if cycle.is_calibration:
         if cycle.calibration_result is None:
             return Verdict.INCOMPLETE, "calibration without a recorded result"
-        if cycle.calibration_result.get("calibration") is None:
-            name = (cycle.fault or {}).get("name")
+        if cycle.calibration_result["calibration"] is None:
+            name = cycle.fault_name
             if name != FaultCode.CALIBRATION_INVALID.name:  # e.g. MOCAP_LOST: nothing computed
                 return Verdict.NOT_SOLVED, f"calibration ended by {name}"
         return None
@@ -205,11 +205,11 @@ def _solve(job: _Job) -> Outcome:
 
 
 def _judge_calibration(job: _Job) -> Check:
-    result = (job.cycle.calibration_result or {}).get("calibration")
+    result = job.cycle.calibration_result["calibration"] if job.cycle.calibration_result else None
     try:
         found = calibrate(job.frames, job.config)
     except CellFault as fault:
-        if result is None and (job.cycle.fault or {}).get("name") == fault.code.name:
+        if result is None and job.cycle.fault_name == fault.code.name:
             return Verdict.FAULT_REPRODUCED, f"re-calibration raised {fault}"
         return Verdict.MISMATCH, f"re-calibration raised {fault}, the record has a result"
     if result is None:
@@ -269,7 +269,7 @@ def judge(cycle: CycleRecord, outcome: Outcome, how: str) -> Check:
         return (Verdict.MISMATCH, problem) if problem else (Verdict.VERIFIED, how)
     if code in SOLVER_FAULTS:
         return Verdict.MISMATCH, f"the record has fault {code} but the re-solve succeeded"
-    solution: dict[str, Any] = (cycle.solution or {}).get("solution") or {}
+    solution = cycle.solved
     try:
         recorded = Transform.from_list(solution["motion"])
     except (KeyError, TypeError, ValueError):
@@ -293,7 +293,7 @@ class _Fast:
 def _fast_inputs(index: int, job: _Job) -> _Fast | None:
     """What the batch path needs, or None when the record does not allow it."""
     cycle, recipe = job.cycle, job.recipe
-    solution = (cycle.solution or {}).get("solution") or {}
+    solution = cycle.solved
     if recipe is None or not isinstance(job.calibration, Calibration) or not solution:
         return None
     try:
@@ -377,7 +377,7 @@ def _batch(group: list[_Fast]) -> list[tuple[int, Check]]:
         cycle = fast.job.cycle
         if as_sent[k] and outcome is motion:  # what `judge` finds, without its per-cycle algebra
             move = cycle.move()
-            assert move is not None
+            assert move is not None and move["oat"] is not None
             problem = line_problem(cycle, move["oat"])
             check = (Verdict.MISMATCH, problem) if problem else (Verdict.VERIFIED, _BATCH_HOW)
         else:

@@ -10,7 +10,7 @@ are divided by 1000 here and only here. The frame tree is
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -184,7 +184,7 @@ def calibration_frames(calibration: Json | None) -> list[tuple[str, str, Transfo
     return [] if t is None else [(CAMERA, HOME, t)]
 
 
-def solution_frames(payload: Json) -> list[tuple[str, str, Transform]]:
+def solution_frames(payload: Mapping[str, Any]) -> list[tuple[str, str, Transform]]:
     """The frames a recorded solution places: home, valve, tool and plate targets."""
     frames = calibration_frames(payload.get("calibration"))
     solution = payload.get("solution") or {}
@@ -200,7 +200,7 @@ def solution_frames(payload: Json) -> list[tuple[str, str, Transform]]:
     return frames
 
 
-def derived_frames(topic: str, payload: Json) -> list[tuple[str, str, Transform]]:
+def derived_frames(topic: str, payload: Mapping[str, Any]) -> list[tuple[str, str, Transform]]:
     """The frame transforms an event implies, for /tf (none for most topics)."""
     if topic == SOLUTION:
         return solution_frames(payload)

@@ -10,7 +10,6 @@ the file is cut, and reports what it recovered and where the damage is.
 from __future__ import annotations
 
 import io
-import json
 import struct
 import zlib
 from collections import Counter
@@ -19,7 +18,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any, NamedTuple
 
-import orjson
 import zstandard
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
@@ -28,6 +26,7 @@ from mcap.records import Channel, Footer, Header, Metadata, Schema, SummaryOffse
 
 from cellctl.record import schemas
 from cellctl.record.metadata import RunMetadata
+from cellctl.record.payloads import loads
 
 MAGIC = b"\x89MCAP0\r\n"
 _RECORD = struct.Struct("<BQ")
@@ -55,18 +54,9 @@ class RecordedMessage(NamedTuple):
     data: bytes
 
     def json(self) -> Any:
-        """The decoded message; ValueError when it is not JSON."""
+        """The message decoded as JSON, unchecked (a topic's Codec decodes it typed);
+        ValueError when it is not JSON."""
         return loads(self.data)
-
-
-def loads(data: bytes) -> Any:
-    """A JSON message decoded by orjson (several times the stdlib's speed on floats); what
-    orjson refuses but the stdlib takes (NaN and Infinity literals, which other tools may
-    write) goes to the stdlib. ValueError when it is not JSON."""
-    try:
-        return orjson.loads(data)
-    except orjson.JSONDecodeError:
-        return json.loads(data)
 
 
 @dataclass(frozen=True)

@@ -1,11 +1,12 @@
 """The recorder: the control loop hands it events, a writer thread puts them in MCAP files.
 
-Callers never wait: every method builds a small dict and appends it to a bounded
+Callers never wait: every method builds its topic's typed message and appends it to a bounded
 queue; when the queue is full the event is dropped, counted in `stats.dropped`
 and logged, because a late robot stop costs more than a hole in the record. The
 writer thread takes the queue in batches (woken at once by a cycle end, else
 every `_COALESCE_SECONDS` while events arrive; with the queue empty it sleeps to its
-flush tick and the next event wakes it), encodes JSON (orjson), adds the derived Foxglove
+flush tick and the next event wakes it), encodes each message through its topic's codec
+(cellctl.record.payloads: the types the audit decodes), adds the derived Foxglove
 messages, finishes a zstd chunk at every cycle end and at least every
 `flush_seconds` (fsync at cycle ends), and splits files and deletes old ones as the
 rules of cellctl.record.rotation say.
@@ -15,28 +16,42 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import json
 import math
 import os
 import threading
 import time
 import uuid
 from collections import deque
-from collections.abc import Callable, Iterator, MutableMapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, MutableMapping
 from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
 from types import TracebackType
-from typing import IO, Any, Literal
+from typing import IO, Any, Literal, TypeVar
 
 import numpy as np
-import orjson
 import structlog
 from mcap.writer import CompressionType, Writer
 
 from cellctl import __version__
-from cellctl.record import foxglove, schemas
+from cellctl.record import foxglove, payloads, schemas
 from cellctl.record.metadata import RunMetadata
+from cellctl.record.payloads import (
+    CalibrationEvent,
+    Codec,
+    Direction,
+    Fault,
+    MocapFrame,
+    Motion,
+    MotionKind,
+    PlcValues,
+    RobotLine,
+    Solution,
+    Transition,
+    Window,
+    encode,
+    oat_dict,
+)
 from cellctl.record.rotation import Retention, Rotation, file_name, prune
 from cellctl.transform import Oat
 
@@ -52,9 +67,9 @@ _COALESCE_SECONDS = 0.1
 _END_CYCLE = "end_cycle"
 _BARRIER = "barrier"
 
-Payload = dict[str, Any]
-Item = tuple[str, int, Payload]
+Item = tuple[str, int, Mapping[str, Any]]  #: topic, log time, message
 _STOP: Item = ("stop", 0, {})
+M = TypeVar("M", bound=Mapping[str, Any])
 
 
 @dataclass
@@ -64,59 +79,6 @@ class RecorderStats:
     dropped: int = 0  #: events lost: queue full, recorder closed, or no file to write to
     files: int = 0    #: files opened
     errors: int = 0   #: write errors (disk full, permissions...)
-
-
-def _oat_dict(oat: Oat | Sequence[float] | dict[str, float] | None) -> dict[str, float] | None:
-    if oat is None:
-        return None
-    if isinstance(oat, dict):
-        return {k: float(oat[k]) for k in "xyzoat"}
-    return dict(zip("xyzoat", (float(v) for v in oat), strict=True))
-
-
-def _json_default(obj: Any) -> Any:
-    if isinstance(obj, np.ndarray | np.generic):
-        return obj.tolist()
-    if isinstance(obj, tuple):  # a NamedTuple (orjson hands them here): an array, as in json
-        return list(obj)
-    if hasattr(obj, "_asdict"):
-        return obj._asdict()
-    if isinstance(obj, set | frozenset):
-        return sorted(obj, key=str)
-    return str(obj)
-
-
-def _finite(obj: Any) -> Any:
-    """`obj` with every NaN/inf replaced by null: JSON has no NaN (marker dropouts do)."""
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: _finite(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_finite(v) for v in obj]
-    if isinstance(obj, np.ndarray | np.generic):
-        return _finite(obj.tolist())
-    return obj
-
-
-#: numpy arrays natively; dataclasses and datetimes to `_json_default`, as json does
-_ORJSON_OPTIONS = (orjson.OPT_SERIALIZE_NUMPY | orjson.OPT_NON_STR_KEYS
-                   | orjson.OPT_PASSTHROUGH_DATACLASS | orjson.OPT_PASSTHROUGH_DATETIME)
-
-
-def encode(payload: Any) -> bytes:
-    """Compact JSON; non-finite numbers become null (orjson does that itself, numpy arrays
-    included). What orjson refuses (integers beyond 64 bits...) goes through the stdlib."""
-    try:
-        return orjson.dumps(payload, default=_json_default, option=_ORJSON_OPTIONS)
-    except TypeError:
-        pass
-    try:
-        text = json.dumps(payload, allow_nan=False, default=_json_default, separators=(",", ":"))
-    except ValueError:
-        text = json.dumps(_finite(payload), allow_nan=False, default=_json_default,
-                          separators=(",", ":"))
-    return text.encode()
 
 
 class _File:
@@ -277,7 +239,11 @@ class Recorder:
 
     # -- events (any thread) ---------------------------------------------------------------
 
-    def _put(self, topic: str, payload: Payload, t_ns: int | None) -> None:
+    def _put(self, codec: Codec[M], message: M, t_ns: int | None) -> None:
+        """Queue a topic's message (typed: the codec's type)."""
+        self._enqueue(codec.topic, message, t_ns)
+
+    def _enqueue(self, topic: str, payload: Mapping[str, Any], t_ns: int | None) -> None:
         if not self._closed and len(self._queue) < self._queue_size:
             self._queue.append((topic, time.time_ns() if t_ns is None else t_ns, payload))
             with self._lock:
@@ -303,66 +269,74 @@ class Recorder:
 
     def set_calibration(self, calibration: dict[str, Any], *, t_ns: int | None = None) -> None:
         """A new calibration is in force: recorded now and in the metadata of the next file."""
-        self._put(schemas.CALIBRATION, {"cycle_id": None, "event": "active",
-                                        "calibration": calibration, "error": None}, t_ns)
+        message: CalibrationEvent = {"cycle_id": None, "event": "active",
+                                     "calibration": calibration, "error": None}
+        self._put(payloads.CALIBRATION, message, t_ns)
 
     def transition(self, cycle_id: str | None, source: str, dest: str, trigger: str, *,
                    t_ns: int | None = None) -> None:
-        self._put(schemas.TRANSITION, {"cycle_id": cycle_id, "source": source, "dest": dest,
-                                       "trigger": trigger}, t_ns)
+        message: Transition = {"cycle_id": cycle_id, "source": source, "dest": dest,
+                               "trigger": trigger}
+        self._put(payloads.TRANSITION, message, t_ns)
 
-    def plc(self, direction: Literal["in", "out"], values: dict[str, Any], *,
+    def plc(self, direction: Literal["in", "out"], values: Mapping[str, Any], *,
             t_ns: int | None = None) -> None:
-        topic = schemas.PLC_IN if direction == "in" else schemas.PLC_OUT
-        self._put(topic, {"values": dict(values)}, t_ns)
+        message: PlcValues = {"values": dict(values)}
+        self._put(payloads.PLC_IN if direction == "in" else payloads.PLC_OUT, message, t_ns)
 
-    def mocap_frame(self, cycle_id: str | None, window: Literal["calibration", "measure"],
-                    frame: int, t_source: float, t_receive: float, markers: np.ndarray, *,
-                    t_ns: int | None = None) -> None:
-        self._put(schemas.MOCAP, {"cycle_id": cycle_id, "window": window, "frame": int(frame),
-                                  "t_source": float(t_source), "t_receive": float(t_receive),
-                                  "markers": np.array(markers, dtype=float)}, t_ns)
+    def mocap_frame(self, cycle_id: str | None, window: Window, frame: int, t_source: float,
+                    t_receive: float, markers: np.ndarray, *, t_ns: int | None = None) -> None:
+        message: MocapFrame = {"cycle_id": cycle_id, "window": window, "frame": int(frame),
+                               "t_source": float(t_source), "t_receive": float(t_receive),
+                               "markers": np.array(markers, dtype=float)}
+        self._put(payloads.MOCAP, message, t_ns)
 
     def solution(self, cycle_id: str | None, valve_code: int, recipe: dict[str, Any],
                  solution: dict[str, Any], calibration: dict[str, Any], *,
                  t_ns: int | None = None) -> None:
-        self._put(schemas.SOLUTION, {"cycle_id": cycle_id, "valve_code": int(valve_code),
-                                     "recipe": recipe, "solution": solution,
-                                     "calibration": calibration}, t_ns)
+        message: Solution = {"cycle_id": cycle_id, "valve_code": int(valve_code),
+                             "recipe": recipe, "solution": solution, "calibration": calibration}
+        self._put(payloads.SOLUTION, message, t_ns)
 
     def calibration_result(self, cycle_id: str | None, result: dict[str, Any] | None,
                            error: str | None, *, t_ns: int | None = None) -> None:
-        self._put(schemas.CALIBRATION, {"cycle_id": cycle_id, "event": "result",
-                                        "calibration": result, "error": error}, t_ns)
+        message: CalibrationEvent = {"cycle_id": cycle_id, "event": "result",
+                                     "calibration": result, "error": error}
+        self._put(payloads.CALIBRATION, message, t_ns)
 
-    def robot_line(self, cycle_id: str | None, direction: Literal["tx", "rx"], line: str, *,
+    def robot_line(self, cycle_id: str | None, direction: Direction, line: str, *,
                    t_ns: int | None = None) -> None:
-        self._put(schemas.ROBOT_LINES, {"cycle_id": cycle_id, "direction": direction,
-                                        "line": line}, t_ns)
+        message: RobotLine = {"cycle_id": cycle_id, "direction": direction, "line": line}
+        self._put(payloads.ROBOT_LINES, message, t_ns)
 
-    def motion(self, cycle_id: str | None, kind: Literal["move", "home", "stop"],
-               oat: Oat | None, seq: int, *, t_ns: int | None = None) -> None:
-        self._put(schemas.ROBOT_MOTION, {"cycle_id": cycle_id, "kind": kind,
-                                         "oat": _oat_dict(oat), "seq": int(seq)}, t_ns)
+    def motion(self, cycle_id: str | None, kind: MotionKind, oat: Oat | None, seq: int, *,
+               t_ns: int | None = None) -> None:
+        message: Motion = {"cycle_id": cycle_id, "kind": kind, "oat": oat_dict(oat),
+                           "seq": int(seq)}
+        self._put(payloads.ROBOT_MOTION, message, t_ns)
 
     def fault(self, cycle_id: str | None, code: int, name: str, reason: str, state: str, *,
               t_ns: int | None = None) -> None:
-        self._put(schemas.FAULT, {"cycle_id": cycle_id, "code": int(code), "name": name,
-                                  "reason": reason, "state": state}, t_ns)
+        message: Fault = {"cycle_id": cycle_id, "code": int(code), "name": name,
+                          "reason": reason, "state": state}
+        self._put(payloads.FAULT, message, t_ns)
 
-    def cycle_summary(self, summary: dict[str, Any], *, t_ns: int | None = None) -> None:
-        payload = dict(summary)
-        if payload.get("motion") is not None:
-            payload["motion"] = _oat_dict(payload["motion"])
-        self._put(schemas.CYCLE, payload, t_ns)
+    def cycle_summary(self, summary: Mapping[str, Any], *, t_ns: int | None = None) -> None:
+        """The fields of a payloads.CycleSummary; `motion` may be an Oat (recorded as x..t).
+
+        A plain mapping for now: the runtime builds its summary as a dict[str, Any]."""
+        message = dict(summary)
+        if message.get("motion") is not None:
+            message["motion"] = oat_dict(message["motion"])
+        self._enqueue(schemas.CYCLE, message, t_ns)
 
     def end_cycle(self, cycle_id: str | None, *, t_ns: int | None = None) -> None:
         """The cycle is over: its chunk is finished and the file fsynced (crash safety)."""
-        self._put(_END_CYCLE, {"cycle_id": cycle_id}, t_ns)
+        self._enqueue(_END_CYCLE, {"cycle_id": cycle_id}, t_ns)
         self._wake.set()  # now, not at the writer's next round
 
     def log(self, level: str, event: str, **fields: Any) -> None:
-        self._put(schemas.LOG, {"level": level, "event": event, "fields": fields}, None)
+        self._enqueue(schemas.LOG, {"level": level, "event": event, "fields": fields}, None)
 
     def structlog_processor(self, logger: Any, method: str,
                             event_dict: MutableMapping[str, Any]) -> MutableMapping[str, Any]:
@@ -430,8 +404,10 @@ class Recorder:
         except OSError as err:
             self._write_failed(err)
 
-    def _messages(self, topic: str, t_ns: int, payload: Payload) -> Iterator[tuple[str, bytes]]:
-        """The message(s) an event becomes: itself plus derived Foxglove views."""
+    def _messages(self, topic: str, t_ns: int,
+                  payload: Mapping[str, Any]) -> Iterator[tuple[str, bytes]]:
+        """The message(s) an event becomes: itself (through its topic's codec) plus derived
+        Foxglove views."""
         if topic == schemas.LOG:
             text = " ".join([payload["event"], *(f"{k}={encode(v).decode()}"
                                                  for k, v in payload["fields"].items())])
@@ -439,7 +415,7 @@ class Recorder:
             return
         if topic == schemas.CALIBRATION and payload["event"] == "active":
             self._metadata = _with_calibration(self._metadata, payload["calibration"])
-        yield topic, encode(payload)
+        yield topic, payloads.CODECS[topic].encode(payload)
         if topic == schemas.MOCAP:
             window = payload["window"]
             if t_ns - self._markers_last.get(window, -self._markers_ns) >= self._markers_ns:

@@ -1,0 +1,405 @@
+"""What each cellctl topic's message holds, as a typed value with one encode and one decode.
+
+The Recorder builds these from the runtime's calls and encodes them; the audit decodes
+them; both sides go through a topic's `Codec`, so a field is named and typed in one
+place. The JSON schemas in schemas.py describe the same shapes to other tools
+(tests/test_payloads.py holds the two equal). The Foxglove topics (/tf, /markers, /log)
+carry Foxglove's own shapes, built by foxglove.py, and cellctl never reads them back.
+
+A decode checks every field a reader relies on, so the type it returns is true of the
+data: a message that is not what its topic says raises ValueError naming the field.
+When the recording format gains a version, the decode is where an older shape is
+brought up to the current type.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any, Generic, Literal, NotRequired, TypedDict, TypeVar
+
+import numpy as np
+import orjson
+
+from cellctl.record import schemas
+from cellctl.transform import FloatArray, Oat
+
+Window = Literal["calibration", "measure"]
+Direction = Literal["tx", "rx"]
+MotionKind = Literal["move", "home", "stop"]
+CycleResult = Literal["ok", "fault", "aborted"]
+CalibrationEventKind = Literal["result", "active"]
+
+
+#: a pose as the robot takes it, keys x y z o a t (mm, degrees; Kawasaki Z-Y-Z, see
+#: transform.Oat). A plain dict, not a TypedDict: its readers go through the keys in order
+#: (`for k in "xyzoat"`), which a TypedDict cannot type; the decode checks all six.
+OatDict = dict[str, float]
+
+
+class Transition(TypedDict):
+    """/cell/transition: the state machine moved."""
+
+    cycle_id: str | None
+    source: str
+    dest: str
+    trigger: str
+
+
+class PlcValues(TypedDict):
+    """/plc/in, /plc/out: what crossed the PLC link; the keys depend on the event (a
+    command edge, a safety change, the link lost, the status block written)."""
+
+    values: dict[str, Any]
+
+
+class MocapFrame(TypedDict):
+    """/mocap/frames: one motion-capture frame of a window. `markers` is (N, 3) mm in {C};
+    a non-finite coordinate is written as null and read back as NaN."""
+
+    cycle_id: str | None
+    window: Window
+    frame: int
+    t_source: float
+    t_receive: float
+    markers: FloatArray
+
+
+class Solution(TypedDict):
+    """/solver/solution: the solve of a cycle with everything it used. `recipe` is
+    Recipe.model_dump(mode="json"), `solution` CycleSolution.to_dict(), `calibration`
+    Calibration.to_dict(): each owned (and validated when read) by its own module."""
+
+    cycle_id: str | None
+    valve_code: int
+    recipe: dict[str, Any]
+    solution: dict[str, Any]
+    calibration: dict[str, Any]
+
+
+class CalibrationEvent(TypedDict):
+    """/calibration: "result", a calibration run ended (the calibration, or the error);
+    "active", a calibration is now in force (it goes into the next file's metadata)."""
+
+    cycle_id: str | None
+    event: CalibrationEventKind
+    calibration: dict[str, Any] | None
+    error: str | None
+
+
+class RobotLine(TypedDict):
+    """/robot/lines: one line of the robot protocol, as on the wire."""
+
+    cycle_id: str | None
+    direction: Direction
+    line: str
+
+
+class Motion(TypedDict):
+    """/robot/motion: a motion sent (`oat` for a move, null for home and stop)."""
+
+    cycle_id: str | None
+    kind: MotionKind
+    oat: OatDict | None
+    seq: int
+
+
+class Fault(TypedDict):
+    """/cell/fault: a fault raised, with the contract's code."""
+
+    cycle_id: str | None
+    code: int
+    name: str
+    reason: str
+    state: str
+
+
+class FaultInfo(TypedDict):
+    """The fault that ended a cycle (in its summary; a Fault message is one too)."""
+
+    code: NotRequired[int]  #: absent where only the name is known (a calibration's error)
+    name: str
+    reason: str
+
+
+class CycleSummary(TypedDict):
+    """/cell/cycle: what a cycle did, written when it ends. `started` and `ended` are
+    epoch seconds or ISO 8601 times."""
+
+    cycle_id: str
+    result: CycleResult
+    valve_code: NotRequired[int | None]
+    started: NotRequired[float | str | None]
+    ended: NotRequired[float | str | None]
+    phases: NotRequired[dict[str, float]]
+    fault: NotRequired[FaultInfo | None]
+    motion: NotRequired[OatDict | None]
+    duration_s: NotRequired[float | None]
+
+
+T = TypeVar("T", bound=Mapping[str, Any])
+
+
+@dataclass(frozen=True)
+class Codec(Generic[T]):
+    """A topic's message type, its one encode and its one decode."""
+
+    topic: str
+    check: Callable[[dict[str, Any]], T]  #: the decoded object as T, or ValueError
+
+    def encode(self, message: T) -> bytes:
+        return encode(message)
+
+    def decode(self, data: bytes) -> T:
+        """The message; ValueError when it is not JSON or not this topic's shape."""
+        d = loads(data)
+        if type(d) is not dict:
+            raise ValueError("not a JSON object")
+        return self.check(d)
+
+
+# -- JSON both ways ------------------------------------------------------------------------
+
+
+def _json_default(obj: Any) -> Any:
+    if isinstance(obj, np.ndarray | np.generic):
+        return obj.tolist()
+    if isinstance(obj, tuple):  # a NamedTuple (orjson hands them here): an array, as in json
+        return list(obj)
+    if hasattr(obj, "_asdict"):
+        return obj._asdict()
+    if isinstance(obj, set | frozenset):
+        return sorted(obj, key=str)
+    return str(obj)
+
+
+def _finite(obj: Any) -> Any:
+    """`obj` with every NaN/inf replaced by null: JSON has no NaN (marker dropouts do)."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_finite(v) for v in obj]
+    if isinstance(obj, np.ndarray | np.generic):
+        return _finite(obj.tolist())
+    return obj
+
+
+#: numpy arrays natively; dataclasses and datetimes to `_json_default`, as json does
+_ORJSON_OPTIONS = (orjson.OPT_SERIALIZE_NUMPY | orjson.OPT_NON_STR_KEYS
+                   | orjson.OPT_PASSTHROUGH_DATACLASS | orjson.OPT_PASSTHROUGH_DATETIME)
+
+
+def encode(payload: Any) -> bytes:
+    """Compact JSON; non-finite numbers become null (orjson does that itself, numpy arrays
+    included). What orjson refuses (integers beyond 64 bits...) goes through the stdlib."""
+    try:
+        return orjson.dumps(payload, default=_json_default, option=_ORJSON_OPTIONS)
+    except TypeError:
+        pass
+    try:
+        text = json.dumps(payload, allow_nan=False, default=_json_default, separators=(",", ":"))
+    except ValueError:
+        text = json.dumps(_finite(payload), allow_nan=False, default=_json_default,
+                          separators=(",", ":"))
+    return text.encode()
+
+
+def loads(data: bytes) -> Any:
+    """A JSON message decoded by orjson (several times the stdlib's speed on floats); what
+    orjson refuses but the stdlib takes (NaN and Infinity literals, which other tools may
+    write) goes to the stdlib. ValueError when it is not JSON."""
+    try:
+        return orjson.loads(data)
+    except orjson.JSONDecodeError:
+        return json.loads(data)
+
+
+# -- conversions the writer and the reader share -------------------------------------------
+
+
+def oat_dict(oat: Oat | Sequence[float] | Mapping[str, float] | None) -> OatDict | None:
+    """A pose (an Oat, six numbers x..t, or a mapping of them) as recorded."""
+    if oat is None:
+        return None
+    if isinstance(oat, Mapping):
+        values = [float(oat[k]) for k in "xyzoat"]
+    else:
+        values = [float(v) for v in oat]
+        if len(values) != 6:
+            raise ValueError(f"a pose has 6 numbers x y z o a t, not {len(values)}")
+    return dict(zip("xyzoat", values, strict=True))
+
+
+def frame_array(markers: Any) -> FloatArray:
+    """A recorded `markers` list as (N, 3), null coordinates as NaN; ValueError when it
+    is not a list of [x, y, z]."""
+    frame = np.array(markers, dtype=float)
+    if frame.ndim != 2 or frame.shape[1] != 3:
+        if frame.size:
+            raise ValueError(f"markers of shape {frame.shape}, not (N, 3)")
+        frame = frame.reshape(0, 3)
+    return frame
+
+
+# -- the checks of each decode --------------------------------------------------------------
+
+_ID = (str, type(None))
+_NUMBER = (int, float)
+
+
+class _Absent:
+    """The type of a field that is not there: in a rule, the field is optional."""
+
+
+_MISSING = _Absent()
+#: per field, the JSON types it may have (exactly: JSON true is no integer; _Absent: it may
+#: be missing), or the strings it may be
+Rule = tuple[type, ...] | frozenset[str]
+Spec = tuple[tuple[str, Rule], ...]
+
+
+def _check(d: Mapping[str, Any], spec: Spec) -> None:
+    """Every field of `spec` in `d` as its rule says; ValueError naming the first that is not.
+
+    One call per message, on every message a replay reads: kept to a loop of lookups."""
+    get = d.get
+    for key, rule in spec:
+        value = get(key, _MISSING)
+        if type(rule) is frozenset:
+            if type(value) is not str or value not in rule:
+                raise ValueError(f"field {key!r} is {_found(value)}, not one of "
+                                 f"{', '.join(sorted(rule))}")
+        elif type(value) not in rule:
+            raise ValueError(f"field {key!r} is {_found(value)}, not "
+                             + " or ".join(_names(rule)))  # type: ignore[arg-type]
+
+
+def _found(value: Any) -> str:
+    if value is _MISSING:
+        return "missing"
+    return repr(value) if type(value) is str else f"a {_names((type(value),))[0]}"
+
+
+def _names(kinds: tuple[type, ...]) -> list[str]:
+    json_names = {"NoneType": "null", "dict": "object", "str": "string", "list": "array",
+                  "int": "integer", "float": "number", "bool": "boolean"}
+    return [json_names.get(k.__name__, k.__name__) for k in kinds if k is not _Absent]
+
+
+def _pose(value: Any, key: str) -> None:
+    """`value` is null or an OatDict."""
+    if value is not None and (type(value) is not dict
+                              or any(type(value.get(k)) not in _NUMBER for k in "xyzoat")):
+        raise ValueError(f"field {key!r} is not a pose of numbers x y z o a t")
+
+
+_TRANSITION: Spec = (("cycle_id", _ID), ("source", (str,)), ("dest", (str,)),
+                     ("trigger", (str,)))
+
+
+def _transition(d: dict[str, Any]) -> Transition:
+    _check(d, _TRANSITION)
+    return d  # type: ignore[return-value]
+
+
+def _plc(d: dict[str, Any]) -> PlcValues:
+    _check(d, (("values", (dict,)),))
+    return d  # type: ignore[return-value]
+
+
+_MOCAP: Spec = (("cycle_id", _ID), ("window", frozenset({"calibration", "measure"})),
+                ("frame", (int,)), ("t_source", _NUMBER), ("t_receive", _NUMBER))
+
+
+def _mocap(d: dict[str, Any]) -> MocapFrame:
+    _check(d, _MOCAP)
+    d["markers"] = frame_array(d.get("markers"))
+    return d  # type: ignore[return-value]
+
+
+_SOLUTION: Spec = (("cycle_id", _ID), ("valve_code", (int,)), ("recipe", (dict,)),
+                   ("solution", (dict,)), ("calibration", (dict,)))
+
+
+def _solution(d: dict[str, Any]) -> Solution:
+    _check(d, _SOLUTION)
+    return d  # type: ignore[return-value]
+
+
+_CALIBRATION: Spec = (("cycle_id", _ID), ("event", frozenset({"result", "active"})),
+                      ("calibration", (dict, type(None))), ("error", (str, type(None))))
+
+
+def _calibration(d: dict[str, Any]) -> CalibrationEvent:
+    _check(d, _CALIBRATION)
+    return d  # type: ignore[return-value]
+
+
+_ROBOT_LINE: Spec = (("cycle_id", _ID), ("direction", frozenset({"tx", "rx"})),
+                     ("line", (str,)))
+
+
+def _robot_line(d: dict[str, Any]) -> RobotLine:
+    _check(d, _ROBOT_LINE)
+    return d  # type: ignore[return-value]
+
+
+_MOTION: Spec = (("cycle_id", _ID), ("kind", frozenset({"move", "home", "stop"})),
+                 ("seq", (int,)))
+
+
+def _motion(d: dict[str, Any]) -> Motion:
+    _check(d, _MOTION)
+    _pose(d.get("oat", _MISSING), "oat")
+    return d  # type: ignore[return-value]
+
+
+_FAULT: Spec = (("cycle_id", _ID), ("code", (int,)), ("name", (str,)), ("reason", (str,)),
+                ("state", (str,)))
+
+
+def _fault(d: dict[str, Any]) -> Fault:
+    _check(d, _FAULT)
+    return d  # type: ignore[return-value]
+
+
+_OPTIONAL_TIME = (int, float, str, type(None), _Absent)
+_SUMMARY: Spec = (("cycle_id", (str,)), ("result", frozenset({"ok", "fault", "aborted"})),
+                  ("valve_code", (int, type(None), _Absent)), ("started", _OPTIONAL_TIME),
+                  ("ended", _OPTIONAL_TIME), ("phases", (dict, _Absent)),
+                  ("fault", (dict, type(None), _Absent)),
+                  ("duration_s", (int, float, type(None), _Absent)))
+_FAULT_INFO: Spec = (("name", (str,)), ("reason", (str,)), ("code", (int, _Absent)))
+
+
+def _summary(d: dict[str, Any]) -> CycleSummary:
+    _check(d, _SUMMARY)
+    phases = d.get("phases")
+    if phases and any(type(v) not in _NUMBER for v in phases.values()):
+        raise ValueError("field 'phases' holds a value that is not a number of seconds")
+    fault = d.get("fault")
+    if fault is not None:
+        _check(fault, _FAULT_INFO)
+    _pose(d.get("motion"), "motion")
+    return d  # type: ignore[return-value]
+
+
+TRANSITION = Codec(schemas.TRANSITION, _transition)
+PLC_IN = Codec(schemas.PLC_IN, _plc)
+PLC_OUT = Codec(schemas.PLC_OUT, _plc)
+MOCAP = Codec(schemas.MOCAP, _mocap)
+SOLUTION = Codec(schemas.SOLUTION, _solution)
+CALIBRATION = Codec(schemas.CALIBRATION, _calibration)
+ROBOT_LINES = Codec(schemas.ROBOT_LINES, _robot_line)
+ROBOT_MOTION = Codec(schemas.ROBOT_MOTION, _motion)
+FAULT = Codec(schemas.FAULT, _fault)
+CYCLE = Codec(schemas.CYCLE, _summary)
+
+#: the codec of every cellctl topic (the Foxglove topics have none: see the docstring)
+CODECS: dict[str, Codec[Any]] = {c.topic: c for c in (
+    TRANSITION, PLC_IN, PLC_OUT, MOCAP, SOLUTION, CALIBRATION, ROBOT_LINES, ROBOT_MOTION,
+    FAULT, CYCLE)}
