@@ -244,6 +244,7 @@ TOPICS: tuple[Topic, ...] = (
             "result": {"enum": ["ok", "fault", "aborted"]},
             "fault": {"type": ["object", "null"]},
             "motion": {"oneOf": [_OAT, {"type": "null"}]},
+            "duration_s": {"type": ["number", "null"]},
         },
         required=("cycle_id", "result"))),
     Topic(LOG, "foxglove.Log", LOG_SCHEMA),
