@@ -78,6 +78,10 @@ def test_encode_then_decode_gives_the_message_back() -> None:
     assert payloads.CYCLE.decode(payloads.CYCLE.encode(summary)) == summary
     bare: payloads.CycleSummary = {"cycle_id": "c2", "result": "ok"}
     assert payloads.CYCLE.decode(payloads.CYCLE.encode(bare)) == bare
+    # what the runtime records for a cycle aborted by a shutdown
+    aborted: payloads.CycleSummary = {"cycle_id": "c3", "result": "aborted",
+                                      "fault": {"reason": "cellctl shut down"}}
+    assert payloads.CYCLE.decode(payloads.CYCLE.encode(aborted)) == aborted
 
 
 @pytest.mark.parametrize(("codec", "data", "message"), [
@@ -95,6 +99,8 @@ def test_encode_then_decode_gives_the_message_back() -> None:
      "field 'phases' holds a value that is not a number"),
     (payloads.CYCLE, b'{"cycle_id":"c1","result":"fault","fault":{"name":"ESTOP"}}',
      "field 'reason' is missing"),
+    (payloads.CYCLE, b'{"cycle_id":"c1","result":"fault","fault":{"reason":"x","code":"1"}}',
+     "field 'code' is '1', not integer"),
     (payloads.MOCAP, b'{"cycle_id":"c1","window":"measure","frame":1,"t_source":0,'
                      b'"t_receive":0,"markers":[[1,2]]}', "markers of shape (1, 2)"),
     (payloads.SOLUTION, b'[1, 2]', "not a JSON object"),

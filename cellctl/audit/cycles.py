@@ -131,7 +131,7 @@ class CycleRecord:
     @property
     def fault_name(self) -> str | None:
         fault = self.fault
-        return fault["name"] if fault else None
+        return fault.get("name") if fault else None
 
     @property
     def solved(self) -> dict[str, Any]:

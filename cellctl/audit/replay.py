@@ -126,7 +126,8 @@ def _fault_text(fault: FaultInfo | None) -> str:
     if not fault:
         return ""
     code = fault.get("code")
-    head = f"{code} {fault['name']}" if code is not None else fault["name"]
+    name = fault.get("name", "")
+    head = f"{code} {name}" if code is not None else name
     return f"{head.strip()}: {fault['reason']}".rstrip(": ")
 
 

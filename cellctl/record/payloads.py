@@ -117,10 +117,11 @@ class Fault(TypedDict):
 
 
 class FaultInfo(TypedDict):
-    """The fault that ended a cycle (in its summary; a Fault message is one too)."""
+    """The fault that ended a cycle (in its summary; a Fault message is one too). A cycle
+    aborted by a shutdown has only a reason; a calibration's error a name and a reason."""
 
-    code: NotRequired[int]  #: absent where only the name is known (a calibration's error)
-    name: str
+    code: NotRequired[int]
+    name: NotRequired[str]
     reason: str
 
 
@@ -373,7 +374,7 @@ _SUMMARY: Spec = (("cycle_id", (str,)), ("result", frozenset({"ok", "fault", "ab
                   ("ended", _OPTIONAL_TIME), ("phases", (dict, _Absent)),
                   ("fault", (dict, type(None), _Absent)),
                   ("duration_s", (int, float, type(None), _Absent)))
-_FAULT_INFO: Spec = (("name", (str,)), ("reason", (str,)), ("code", (int, _Absent)))
+_FAULT_INFO: Spec = (("reason", (str,)), ("name", (str, _Absent)), ("code", (int, _Absent)))
 
 
 def _summary(d: dict[str, Any]) -> CycleSummary:
