@@ -1,6 +1,7 @@
-"""Recording a cell run to MCAP, and reading, auditing and recovering recordings.
+"""The recording format: a cell run recorded to MCAP, read back (damaged or not), recovered.
 
-See docs/audits.md for the topics, the files and the guarantees.
+The audit of recordings is cellctl.audit, on top of this package. See docs/audits.md for
+the topics, the files and the guarantees.
 """
 
 from cellctl.record.metadata import RunMetadata
