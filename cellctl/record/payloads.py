@@ -155,7 +155,10 @@ class Codec(Generic[T]):
 
     def decode(self, data: bytes) -> T:
         """The message; ValueError when it is not JSON or not this topic's shape."""
-        d = loads(data)
+        try:  # `loads`, inlined: this runs for every message a replay reads
+            d = orjson.loads(data)
+        except orjson.JSONDecodeError:
+            d = json.loads(data)
         if type(d) is not dict:
             raise ValueError("not a JSON object")
         return self.check(d)
@@ -270,13 +273,13 @@ def _check(d: Mapping[str, Any], spec: Spec) -> None:
     get = d.get
     for key, rule in spec:
         value = get(key, _MISSING)
+        if type(value) in rule or (type(value) is str and value in rule):
+            continue
         if type(rule) is frozenset:
-            if type(value) is not str or value not in rule:
-                raise ValueError(f"field {key!r} is {_found(value)}, not one of "
-                                 f"{', '.join(sorted(rule))}")
-        elif type(value) not in rule:
-            raise ValueError(f"field {key!r} is {_found(value)}, not "
-                             + " or ".join(_names(rule)))  # type: ignore[arg-type]
+            raise ValueError(f"field {key!r} is {_found(value)}, not one of "
+                             f"{', '.join(sorted(rule))}")
+        raise ValueError(f"field {key!r} is {_found(value)}, not "
+                         + " or ".join(_names(rule)))  # type: ignore[arg-type]
 
 
 def _found(value: Any) -> str:
