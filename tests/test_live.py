@@ -24,7 +24,7 @@ from websockets.sync.client import ClientConnection, connect
 from cellctl.config import LiveConfig
 from cellctl.live import ListenError, LiveServer, gate, layout
 from cellctl.record import foxglove, schemas
-from cellctl.record.writer import encode
+from cellctl.record.payloads import encode
 from cellctl.transform import Transform
 
 SUBPROTOCOL = "foxglove.sdk.v1"

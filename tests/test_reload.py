@@ -29,7 +29,7 @@ from cellctl.demo import Operator, Sims
 from cellctl.faults import FaultCode
 from cellctl.record import Recorder, RunMetadata, schemas
 from cellctl.record.reader import RecordedMessage, RecordingReader
-from cellctl.record.writer import recording_files
+from cellctl.record.rotation import recording_files
 from cellctl.runtime import CellRuntime
 from cellctl.states import State
 

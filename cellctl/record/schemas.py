@@ -245,6 +245,10 @@ TOPICS: tuple[Topic, ...] = (
             "result": {"enum": ["ok", "fault", "aborted"]},
             "fault": {"type": ["object", "null"]},
             "motion": {"oneOf": [_OAT, {"type": "null"}]},
+            "duration_s": {"type": ["number", "null"]},
+            "unrecorded_cycles": {"type": "integer", "minimum": 1,
+                                  "description": "cycles before this one the recorder could"
+                                                 " not write (recording.required = false)"},
         },
         required=("cycle_id", "result"))),
     Topic(RECIPES, "cellctl.RecipeTable", _obj(
