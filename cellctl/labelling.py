@@ -62,6 +62,11 @@ MAX_POINTS = 256
 GHOST_TOLERANCES = 2.0
 
 
+class SecondBody(MarkersInvalid):
+    """A frame holds two complete, disjoint copies of the body: two castings of one recipe
+    are in view, so whichever is labelled may be the wrong one."""
+
+
 @dataclass(frozen=True)
 class RejectedFrame:
     """A frame of a window left out of the average, and why."""
@@ -118,6 +123,8 @@ class Leftovers:
     frames: tuple[int, ...]
     #: (U, N, 3), NaN where there is no point left
     points: FloatArray
+    #: frames (not used) refused because they held two complete copies of the body
+    second_bodies: tuple[int, ...] = ()
 
     def frame_points(self) -> list[FloatArray]:
         """Each row's points: label the next known body among these (the tool first, then
@@ -143,6 +150,8 @@ class Averaged:
     leftovers: Leftovers = field(default_factory=lambda: Leftovers((), np.zeros((0, 0, 3))))
     #: the fit of `points` (R, t, residuals, problem) when the labelling made it already
     fit: Fit | None = None
+    #: frames refused because they held two complete copies of the body (SecondBody)
+    second_bodies: tuple[int, ...] = ()
 
     @property
     def frames_used(self) -> int:
@@ -508,6 +517,12 @@ def _check_one_pose(
     apart = np.linalg.norm(placed - placed[0], axis=-1).max(axis=-1)
     if (apart > body.tol).any():
         other = order[int(np.argmax(apart > body.tol))]
+        if not set(frame.candidates[chosen]) & set(frame.candidates[other]):
+            raise SecondBody(
+                f"ambiguous: two complete copies of the body in one frame "
+                f"({_describe(body.labels, frame.candidates[chosen])} and "
+                f"{_describe(body.labels, frame.candidates[other])}, {apart.max():.0f} mm apart)"
+            )
         raise MarkersInvalid(
             f"ambiguous: {_describe(body.labels, frame.candidates[chosen])} and "
             f"{_describe(body.labels, frame.candidates[other])} both fit, placing the body up "
@@ -636,6 +651,8 @@ class _Window:
     indices: IntArray  #: (K, M)
     labelled: BoolArray  #: (K,)
     failures: dict[int, str]
+    #: frames refused because they hold two complete copies of the body (SecondBody)
+    second_bodies: set[int] = field(default_factory=set)
 
     @classmethod
     def empty(cls, total: int, m: int) -> _Window:
@@ -649,6 +666,8 @@ class _Window:
     def put(self, k: int, outcome: Labelled | MarkersInvalid) -> None:
         if isinstance(outcome, MarkersInvalid):
             self.failures[k] = outcome.reason
+            if isinstance(outcome, SecondBody):
+                self.second_bodies.add(k)
         else:
             self.points[k], self.indices[k] = outcome.points, outcome.indices
             self.labelled[k] = True
@@ -803,6 +822,7 @@ def _average(window: _Window, body: Body, need: int) -> Averaged:
         frames_total=total,
         rejected=tuple(rejected),
         consumed=tuple(consumed),
+        second_bodies=tuple(sorted(window.second_bodies)),
     )
 
 
@@ -823,7 +843,21 @@ def _leftovers(frames: Sequence[ArrayLike], stacked: tuple[FloatArray, BoolArray
     rows = [r for r, k in enumerate(used) for _ in avg.consumed[k]]
     cols = [i for k in used for i in avg.consumed[k]]
     cloud[rows, cols] = np.nan
-    return Leftovers(avg.used, cloud)
+    return Leftovers(avg.used, cloud, avg.second_bodies)
+
+
+def _whole_copy(points: FloatArray, body: Body) -> str | None:
+    """A labelling of `body` among one frame's left-over points (NaN rows are absent) that
+    passes the fit's checks (residuals, tilt, work area), described; None when none."""
+    frame = _prepare(points[~np.isnan(points[:, 0])], body, body.distances)
+    if frame.error is not None or not frame.candidates:
+        return None
+    measured = frame.points[np.array(frame.candidates, dtype=np.intp)]
+    problems = _fit(body, measured)[3]
+    for c, candidate in enumerate(frame.candidates):
+        if problems[c] is None:
+            return _describe(body.labels, candidate)
+    return None
 
 
 def second_instance(leftovers: Leftovers, body: Body) -> str | None:
@@ -833,10 +867,17 @@ def second_instance(leftovers: Leftovers, body: Body) -> str | None:
     labelling tolerance), at the same place in at least two of the used frames (in
     the one frame when only one is used), could be two markers of a second instance
     of the body whose other markers are hidden: the body labelled may be the wrong
-    one. Random strays do not repeat from frame to frame; a casting does. With a work
+    one. Random strays do not repeat from frame to frame; a casting does. A complete
+    copy in the left-over points of one frame, or a frame refused for holding two
+    complete copies (`SecondBody`, not used, so not among the leftovers), is enough
+    alone: strays do not form a whole body that passes the fit's checks. With a work
     area, points too far from it to belong to a body whose origin lies in it are
     ignored. None when nothing left over could be one.
     """
+    if leftovers.second_bodies:
+        return (f"ambiguous: frame {leftovers.second_bodies[0]} holds two complete castings of "
+                "this recipe, so the one labelled may be the wrong one; clear the view or set "
+                "solver.work_area")
     tol, area = body.tol, body.area
     dm = body.pair_distances
     reach = body.radius + tol
@@ -852,6 +893,12 @@ def second_instance(leftovers: Leftovers, body: Body) -> str | None:
     hit = (np.abs(d[..., None] - dm) <= tol).any(axis=-1)
     if not hit.any():
         return None
+    for r in np.flatnonzero(hit.any(axis=-1)).tolist():
+        whole = _whole_copy(cloud[r], body)
+        if whole is not None:  # one frame suffices: strays do not form a whole body
+            return (f"ambiguous: the points left over in frame {leftovers.frames[r]} form a "
+                    f"complete second casting of this recipe ({whole}), so the one labelled "
+                    "may be the wrong one; clear the view or set solver.work_area")
     found = [(leftovers.frames[r], cloud[r, i[p]], cloud[r, j[p]], float(d[r, p]))
              for r, p in np.argwhere(hit).tolist()]  # fmt: skip
     needed = min(2, len(leftovers.frames))

@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from cellctl.config import CellConfig, layout_warnings
@@ -290,6 +290,9 @@ def test_the_solution_records_used_and_rejected_frames_as_data() -> None:
     layout=st.sampled_from([VALVE, SCALENE]),
     area=st.booleans(),
 )  # fmt: skip
+# found by this test: the target whole in one frame only, beside a whole second casting
+@example(seed=0, x=0.0, y=0.0, yaw=0.0, strays=0, second="whole", hidden=(0, 1), hidden_in=9,
+         layout=VALVE, area=False)
 def test_an_accepted_solution_is_always_the_target(
     seed: int, x: float, y: float, yaw: float, strays: int, second: str | None,
     hidden: tuple[int, ...], hidden_in: int, layout: dict[str, Any], area: bool,
