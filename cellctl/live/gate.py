@@ -27,7 +27,7 @@ BUFFER_BYTES = 256 * 1024
 _CHUNK = 64 * 1024
 #: a refused connection is read (and its request discarded) for this long at most,
 #: and this many at once: a flood of connections costs no more
-_REFUSED_LINGER = 1.0
+_REFUSED_LINGER = 5.0
 _MAX_REFUSED = 16
 _REFUSED = "refused"
 #: how often deadlines are looked at while any is pending
@@ -71,6 +71,8 @@ class ClientGate:
         self._thread: threading.Thread | None = None
         #: refused connections being read to their end, with the time they are closed anyway
         self._refused: dict[socket.socket, float] = {}
+        #: refused connections whose request has not been read whole yet: what came so far
+        self._unanswered: dict[socket.socket, bytearray] = {}
         #: client sides whose server has not answered yet, with their handshake deadline
         self._handshakes: dict[_Side, float] = {}
         #: the client side of every connection relayed now (a parked socket is in no
@@ -160,27 +162,38 @@ class ClientGate:
         log.info("live view client connected", peer=str(address[0]), clients=self.stats.clients)
 
     def _refuse(self, sock: socket.socket) -> None:
-        """Answer 503 and read what the client sent until it hangs up (closing with its
-        request unread would reset the connection before it reads the answer)."""
-        with contextlib.suppress(OSError):
-            sock.send(_REFUSAL)
-            sock.shutdown(socket.SHUT_WR)
+        """Read the client's request, answer 503 once it is whole, then read until the
+        client hangs up: an answer sent before the request arrived, or a close with the
+        request unread, resets the connection before the client reads the answer."""
         if len(self._refused) >= _MAX_REFUSED:
             self._close_refused(next(iter(self._refused)))
         self._refused[sock] = time.monotonic() + _REFUSED_LINGER
+        self._unanswered[sock] = bytearray()
         self._selector.register(sock, selectors.EVENT_READ, _REFUSED)
+
+    def _answer_refused(self, sock: socket.socket) -> None:
+        if self._unanswered.pop(sock, None) is not None:
+            with contextlib.suppress(OSError):
+                sock.send(_REFUSAL)
+                sock.shutdown(socket.SHUT_WR)
 
     def _drain_refused(self, sock: socket.socket) -> None:
         try:
-            if sock.recv(_CHUNK):
-                return
+            data = sock.recv(_CHUNK)
         except (BlockingIOError, InterruptedError):
             return
         except OSError:
-            pass
-        self._close_refused(sock)
+            data = b""
+        request = self._unanswered.get(sock)
+        if data and request is not None:
+            request += data
+            if b"\r\n\r\n" in request or len(request) > _CHUNK:
+                self._answer_refused(sock)
+        if not data:
+            self._close_refused(sock)
 
     def _close_refused(self, sock: socket.socket) -> None:
+        self._answer_refused(sock)  # best effort for a client that never finished asking
         del self._refused[sock]
         self._selector.unregister(sock)
         sock.close()
