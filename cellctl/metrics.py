@@ -322,7 +322,7 @@ class MetricsServer:
                 except OSError:
                     pass  # the client went away or was too slow
                 except Exception:
-                    log.exception("metrics request failed")
+                    log.exception("metrics_request_failed")
 
     def _answer(self, conn: socket.socket) -> None:
         conn.settimeout(REQUEST_TIMEOUT)

@@ -121,7 +121,7 @@ class ClientGate:
                     elif isinstance(key.data, _Side):
                         self._service(key.data, events)
                 except Exception:  # the gate outlives any one connection's surprise
-                    log.exception("live gate step failed")
+                    log.exception("live_gate_step_failed")
                     if isinstance(key.data, _Side):
                         self._drop(key.data)
             self._expire()
@@ -132,13 +132,13 @@ class ClientGate:
         except (BlockingIOError, InterruptedError):
             return
         except OSError as err:  # out of file descriptors: try again at the next connection
-            log.warning("live view cannot accept a connection", error=str(err))
+            log.warning("live_accept_failed", error=str(err))
             return
         client.setblocking(False)
         if self.stats.clients >= self._max_clients:
             self.stats.rejected += 1
             self._refuse(client)
-            log.warning("live view client refused: too many clients",
+            log.warning("live_client_refused_too_many",
                         peer=str(address[0]), max_clients=self._max_clients,
                         key="live.max_clients")
             return
@@ -146,7 +146,7 @@ class ClientGate:
             upstream = socket.create_connection(self._upstream, timeout=1.0)
         except OSError as err:
             client.close()
-            log.error("live view server does not answer on loopback", error=str(err))
+            log.error("live_server_not_answering", error=str(err))
             return
         upstream.setblocking(False)
         for sock in (client, upstream):
@@ -159,7 +159,7 @@ class ClientGate:
         self._interest(b)
         self.stats.clients += 1
         self.stats.accepted += 1
-        log.info("live view client connected", peer=str(address[0]), clients=self.stats.clients)
+        log.info("live_client_connected", peer=str(address[0]), clients=self.stats.clients)
 
     def _refuse(self, sock: socket.socket) -> None:
         """Read the client's request, answer 503 once it is whole, then read until the
@@ -205,7 +205,7 @@ class ClientGate:
                 self._close_refused(sock)
         for side, deadline in list(self._handshakes.items()):
             if now > deadline:
-                log.warning("live view client dropped: no WebSocket handshake",
+                log.warning("live_client_dropped_no_handshake",
                             seconds=HANDSHAKE_SECONDS)
                 self._drop(side)
 
@@ -264,4 +264,4 @@ class ClientGate:
             with contextlib.suppress(OSError):
                 s.sock.close()
         self.stats.clients -= 1
-        log.info("live view client left", clients=self.stats.clients)
+        log.info("live_client_left", clients=self.stats.clients)

@@ -63,6 +63,6 @@ def listen(host: str, port: int, section: str, backlog: int) -> socket.socket:
     if is_loopback(host):
         log.info("listening", endpoint=section, host=host, port=bound)
     else:
-        log.warning("listening beyond loopback: reachable from the network",
+        log.warning("listening_beyond_loopback",
                     endpoint=section, host=host, port=bound, key=f"{section}.host")
     return sock

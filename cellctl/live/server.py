@@ -259,7 +259,7 @@ class LiveServer:
             if due:
                 self._unknown_logged = now
         if due:
-            log.error("live view: message on a topic it does not serve, dropped", topic=topic)
+            log.error("live_unknown_topic_dropped", topic=topic)
 
     def _resend_latched(self, topic: str) -> None:
         for (latched_topic, _), message in list(self._latched.items()):
@@ -281,7 +281,7 @@ class LiveServer:
                 try:
                     self._channels[topic].log(data, log_time=t_ns)
                 except Exception:  # the view is not worth a dead sender
-                    log.exception("live view: a message could not be sent", topic=topic)
+                    log.exception("live_send_failed", topic=topic)
                 with self._lock:
                     self._sent += 1
             time.sleep(_COALESCE_SECONDS)
