@@ -18,7 +18,7 @@ from typing import Any, ClassVar
 
 from cellctl.config import CellConfig, ConfigError
 from cellctl.record import payloads, schemas
-from cellctl.record.metadata import RunMetadata
+from cellctl.record.metadata import FORMAT_VERSION, RunMetadata
 from cellctl.record.payloads import (
     CalibrationEvent,
     CycleSummary,
@@ -43,6 +43,8 @@ class FileContext:
         self.path = path
         self.metadata = metadata
         self.problem = problem or ("" if metadata else "the file has no run metadata")
+        #: the recording format its messages are decoded as (today's without metadata)
+        self.format_version = metadata.format_version if metadata else FORMAT_VERSION
 
     def config(self) -> CellConfig:
         """The recorded config; raises ConfigError when it cannot be rebuilt."""
@@ -162,9 +164,11 @@ class Assembler:
         self.active_calibration: dict[str, Any] | None = None
         self.context: FileContext | None = None
         self._shared: list[Any] = []  #: recent distinct recipes and calibrations
+        self._codecs = _CODECS
 
     def start_file(self, context: FileContext) -> None:
         self.context = context
+        self._codecs = _codecs(context.format_version)
         if context.metadata is not None and context.metadata.calibration is not None:
             self.active_calibration = context.metadata.calibration
 
@@ -175,7 +179,7 @@ class Assembler:
         """
         assert self.context is not None, "start_file first"
         topic = msg.topic
-        codec = _CODECS.get(topic)
+        codec = self._codecs.get(topic)
         if codec is None:
             return _NONE
         d = codec.decode(msg.data)
@@ -246,6 +250,12 @@ _CODECS: dict[str, payloads.Codec[Any]] = {c.topic: c for c in (
     payloads.ROBOT_MOTION, payloads.FAULT, payloads.CYCLE, payloads.TRANSITION)}
 #: the topics the assembler reads: a reader can skip the others unread
 TOPICS = frozenset(_CODECS)
+
+
+def _codecs(version: int) -> dict[str, payloads.Codec[Any]]:
+    """The audit's codecs for a file of that format version (older shapes brought up)."""
+    every = payloads.codecs_for(version)
+    return {topic: every[topic] for topic in TOPICS}
 #: link keep-alive lines: not part of what a cycle did
 _KEEPALIVE = ("PING", "PONG")
 

@@ -3,6 +3,11 @@
 An audit years later must be able to tell which software, configuration, recipe
 table and calibration produced each file without anything but the file, so
 every split file repeats it as an MCAP metadata record (`cellctl.run`).
+
+It also names the file's format version (`format_version`), so a reader knows which
+shapes the messages have: `FORMAT_VERSIONS` says what each version holds (the table in
+docs/audits.md says the same), and the decode of an older version's messages brings them
+to today's types in one place (cellctl.record.payloads.codecs_for).
 """
 
 from __future__ import annotations
@@ -17,6 +22,17 @@ from typing import Any
 from cellctl import __version__
 from cellctl.config import CellConfig, ConfigError, parse_config
 
+#: what each recording format version holds; a new version is one line here (and its
+#: row in docs/audits.md, and its upgrade steps in payloads._UPGRADES when a shape changed)
+FORMAT_VERSIONS: dict[int, str] = {
+    1: "every file without format_version (before issue 13): the topics of docs/audits.md; "
+       "solutions up to issue 10 without used_frames and with rejected frames as text",
+    2: "format_version 2: typed payloads, /cell/recipes, the summary's unrecorded_cycles, "
+       "solutions with used_frames and rejected frames as {frame, reason}",
+}
+#: the version this cellctl writes
+FORMAT_VERSION = max(FORMAT_VERSIONS)
+
 _FIELDS = ("software_version", "config_text", "config_sha256", "recipes_sha256", "host",
            "recipes_json")
 
@@ -24,6 +40,23 @@ _FIELDS = ("software_version", "config_text", "config_sha256", "recipes_sha256",
 def sha256_hex(data: str | bytes) -> str:
     raw = data.encode() if isinstance(data, str) else data
     return hashlib.sha256(raw).hexdigest()
+
+
+def format_version(data: dict[str, str]) -> int:
+    """The format version a `cellctl.run` record names (1 without the field); ValueError
+    when it is not a version this cellctl knows (a newer cellctl wrote the file)."""
+    text = data.get("format_version")
+    if text is None:
+        return 1
+    try:
+        version = int(text)
+    except ValueError:
+        raise ValueError(f"run metadata key format_version is {text!r}, not a number") from None
+    if version not in FORMAT_VERSIONS:
+        raise ValueError(f"recording format version {version} is not one this cellctl reads "
+                         f"(versions {min(FORMAT_VERSIONS)} to {FORMAT_VERSION}): a newer "
+                         "cellctl wrote it")
+    return version
 
 
 @dataclass(frozen=True)
@@ -37,6 +70,8 @@ class RunMetadata:
     #: the recipe table as loaded (CellConfig.recipes_json(), hashed by recipes_sha256), so a
     #: replay has the recipes even when they came from a CSV file next to the config
     recipes_json: str = ""
+    #: the recording format (FORMAT_VERSIONS); a file without the field is version 1
+    format_version: int = FORMAT_VERSION
 
     @classmethod
     def for_run(cls, config_text: str, recipes_json: str = "",
@@ -57,6 +92,7 @@ class RunMetadata:
         """As the string map of an MCAP metadata record."""
         data = {name: str(getattr(self, name)) for name in _FIELDS}
         data["calibration"] = "" if self.calibration is None else json.dumps(self.calibration)
+        data["format_version"] = str(self.format_version)
         return data
 
     @classmethod
@@ -69,7 +105,8 @@ class RunMetadata:
             calibration = json.loads(data["calibration"]) if data["calibration"] else None
         except json.JSONDecodeError as err:
             raise ValueError(f"run metadata key calibration is not JSON: {err}") from None
-        return cls(calibration=calibration, **{name: data.get(name, "") for name in _FIELDS})
+        return cls(calibration=calibration, format_version=format_version(data),
+                   **{name: data.get(name, "") for name in _FIELDS})
 
     def problems(self) -> list[str]:
         """Hash mismatches: a record whose text no longer matches its hash was altered."""

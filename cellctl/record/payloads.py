@@ -8,22 +8,25 @@ carry Foxglove's own shapes, built by foxglove.py, and cellctl never reads them 
 
 A decode checks every field a reader relies on, so the type it returns is true of the
 data: a message that is not what its topic says raises ValueError naming the field.
-When the recording format gains a version, the decode is where an older shape is
-brought up to the current type.
+A file of an older format version (cellctl.record.metadata.FORMAT_VERSIONS) is decoded
+with `codecs_for(version)`: the same codecs, each first bringing an older shape to today's
+(`_UPGRADES`), so readers only ever see the current types.
 """
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Generic, Literal, NotRequired, TypedDict, TypeVar
 
 import numpy as np
 import orjson
 
 from cellctl.record import schemas
+from cellctl.record.metadata import FORMAT_VERSION
 from cellctl.transform import FloatArray, Oat
 
 Window = Literal["calibration", "measure"]
@@ -429,3 +432,62 @@ RECIPES = Codec(schemas.RECIPES, _recipes)
 CODECS: dict[str, Codec[Any]] = {c.topic: c for c in (
     TRANSITION, PLC_IN, PLC_OUT, MOCAP, SOLUTION, CALIBRATION, ROBOT_LINES, ROBOT_MOTION,
     FAULT, CYCLE, RECIPES)}
+
+
+# -- older format versions -------------------------------------------------------------------
+
+Upgrade = Callable[[dict[str, Any]], dict[str, Any]]
+
+
+def _solution_from_v1(d: dict[str, Any]) -> dict[str, Any]:
+    """A version-1 solution written before issue 10 gives its rejected frames as text
+    ("frame 3: reason") and no `used_frames`: every frame not rejected was used. Anything
+    else is left as it is (later version-1 files have today's shape already)."""
+    solution = d.get("solution")
+    if type(solution) is not dict or "used_frames" in solution:
+        return d
+    total, rejected = solution.get("frames_total"), solution.get("rejected")
+    if type(total) is not int or type(rejected) is not list:
+        return d
+    parsed = []
+    for item in rejected:
+        head, sep, reason = item.partition(": ") if type(item) is str else ("", "", "")
+        word, _, number = head.partition(" ")
+        if not sep or word != "frame" or not number.isdigit():
+            return d  # not the old shape: the re-solve falls back to the full path
+        parsed.append({"frame": int(number), "reason": reason})
+    refused = {r["frame"] for r in parsed}
+    solution["rejected"] = parsed
+    solution["used_frames"] = [i for i in range(total) if i not in refused]
+    return d
+
+
+#: per format version, by topic, the step that brings a message of that version to the
+#: next version's shape (run before the check); a version whose shapes did not change
+#: needs no entry
+_UPGRADES: dict[int, dict[str, Upgrade]] = {
+    1: {schemas.SOLUTION: _solution_from_v1},
+}
+
+
+@functools.cache
+def codecs_for(version: int) -> dict[str, Codec[Any]]:
+    """Every topic's codec for a file of recording format `version`: today's `CODECS`, each
+    preceded by the steps that bring that version's messages to today's types."""
+    steps: dict[str, list[Upgrade]] = {}
+    for older in range(version, FORMAT_VERSION):
+        for topic, step in _UPGRADES.get(older, {}).items():
+            steps.setdefault(topic, []).append(step)
+    return {topic: _upgrading(codec, steps[topic]) if topic in steps else codec
+            for topic, codec in CODECS.items()}
+
+
+def _upgrading(codec: Codec[T], steps: list[Upgrade]) -> Codec[T]:
+    check = codec.check
+
+    def upgraded_check(d: dict[str, Any]) -> T:
+        for step in steps:
+            d = step(d)
+        return check(d)
+
+    return replace(codec, check=upgraded_check)
