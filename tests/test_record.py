@@ -464,7 +464,10 @@ def test_recover_writes_a_clean_indexed_copy(recording: Path, tmp_path: Path) ->
     assert info.indexed and info.messages == report.messages
     assert schemas.RECOVERED_METADATA in info.metadata
     assert info.metadata[schemas.RECOVERED_METADATA]["bytes_read"] == str(report.bytes_read)
-    assert replay([copy]).ok
+    audit = replay([copy])  # issue 13: a recovered copy fails unless accepted, and says so
+    assert not audit.ok and str(copy) in audit.recovered
+    assert all(row.recovered for row in audit.rows)
+    assert replay([copy], accept_recovered=True).ok
     with pytest.raises(FileExistsError):
         recover(cut, copy)
 

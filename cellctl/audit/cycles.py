@@ -39,8 +39,11 @@ class FileContext:
 
     _configs: ClassVar[dict[tuple[str, str, str], CellConfig | str]] = {}
 
-    def __init__(self, path: Path, metadata: RunMetadata | None, problem: str = "") -> None:
+    def __init__(self, path: Path, metadata: RunMetadata | None, problem: str = "",
+                 recovered: str = "") -> None:
         self.path = path
+        #: the file is a `cellctl recover` copy: its damage record in words, else ''
+        self.recovered = recovered
         self.metadata = metadata
         self.problem = problem or ("" if metadata else "the file has no run metadata")
         #: the recording format its messages are decoded as (today's without metadata)

@@ -3,8 +3,10 @@
 Files are read in name order (the recorder's names sort by time) through the
 tolerant reader, cycles are assembled across file splits, filtered, and verified
 in batches (cellctl.audit.verify). The result fails (`ok` False) on any
-mismatch or unverifiable cycle, any damaged file, or any unreadable message;
-a file that merely ends without a footer (a crash) does not fail it by itself.
+mismatch or unverifiable cycle, any damaged file, any file that is not a cellctl
+recording, any recovered copy (unless accepted: it is reported all the same), or any
+unreadable message; a file that merely ends without a footer (a crash) does not fail it
+by itself.
 """
 
 from __future__ import annotations
@@ -22,8 +24,10 @@ from typing import Any
 
 from cellctl.audit.cycles import TOPICS, Assembler, CycleRecord, FileContext
 from cellctl.audit.verify import FAILING, Check, Verdict, Verifier
+from cellctl.record import schemas
 from cellctl.record.payloads import FaultInfo
 from cellctl.record.reader import ReadReport, RecordingReader
+from cellctl.record.recover import recovered_from
 from cellctl.record.rotation import FILE_SUFFIX, recording_files
 
 _BATCH = 512
@@ -64,6 +68,8 @@ class AuditRow:
     fault: str
     verdict: Verdict
     detail: str
+    #: the damage record of the recovered copy it was read from ('' for an original file)
+    recovered: str = ""
 
     @property
     def time(self) -> str:
@@ -75,7 +81,7 @@ class AuditRow:
             "valve_code": self.valve_code, "phases": self.phases, "frames": self.frames,
             "markers": self.markers, "rms_mm": self.rms_mm, "motion": self.motion,
             "replies": self.replies, "result": self.result, "fault": self.fault,
-            "verdict": str(self.verdict), "detail": self.detail,
+            "verdict": str(self.verdict), "detail": self.detail, "recovered": self.recovered,
         }
 
 
@@ -85,6 +91,9 @@ class ReplayResult:
     files: list[ReadReport]
     problems: list[str]  #: unreadable messages, altered metadata, late messages
     notes: list[str] = field(default_factory=list)  #: worth knowing, not failing the audit
+    #: per recovered copy read (its path), its damage record in words
+    recovered: dict[str, str] = field(default_factory=dict)
+    accept_recovered: bool = False  #: recovered copies do not fail the audit (still reported)
 
     @property
     def counts(self) -> Counter[str]:
@@ -93,7 +102,8 @@ class ReplayResult:
     @property
     def ok(self) -> bool:
         return (not self.problems and not any(f.damaged for f in self.files)
-                and not any(r.verdict in FAILING for r in self.rows))
+                and not any(r.verdict in FAILING for r in self.rows)
+                and (self.accept_recovered or not self.recovered))
 
 
 def expand_paths(args: Iterable[str | Path]) -> list[Path]:
@@ -157,12 +167,14 @@ def audit_row(cycle: CycleRecord, check: Check) -> AuditRow:
         fault=_fault_text(cycle.fault),
         verdict=check[0],
         detail=check[1],
+        recovered=cycle.context.recovered,
     )
 
 
 def replay(paths: Sequence[Path | str], filters: Filters | None = None, *, full: bool = False,
-           progress: Progress | None = None) -> ReplayResult:
-    """Read `paths` in order, assemble the cycles, filter and verify them."""
+           progress: Progress | None = None, accept_recovered: bool = False) -> ReplayResult:
+    """Read `paths` in order, assemble the cycles, filter and verify them; recovered copies
+    fail the result unless `accept_recovered`."""
     keep = (filters or Filters()).keep
     verifier = Verifier(full=full)
     assembler = Assembler()
@@ -170,6 +182,7 @@ def replay(paths: Sequence[Path | str], filters: Filters | None = None, *, full:
     reports: list[ReadReport] = []
     problems: list[str] = []
     pending: list[CycleRecord] = []
+    contexts: dict[Path, FileContext] = {}
 
     def verify_pending() -> None:
         rows.extend(audit_row(c, v) for c, v in
@@ -187,7 +200,8 @@ def replay(paths: Sequence[Path | str], filters: Filters | None = None, *, full:
         started = False
         for batch in reader.batches():  # a chunk at a time: a cycle's messages, mostly
             if not started:  # metadata records precede the first message
-                assembler.start_file(_context(path, reader, problems))
+                contexts[path] = _context(path, reader, problems)
+                assembler.start_file(contexts[path])
                 started = True
             for msg in batch:
                 try:
@@ -200,6 +214,8 @@ def replay(paths: Sequence[Path | str], filters: Filters | None = None, *, full:
                     take(ended)
             if progress is not None:
                 progress(index, len(paths), len(rows) + len(pending))
+        if not started:  # no message of the audit's topics: the metadata still says what it is
+            contexts[path] = _context(path, reader, problems)
         reports.append(reader.report)
     take(assembler.finish())
     verify_pending()
@@ -208,18 +224,26 @@ def replay(paths: Sequence[Path | str], filters: Filters | None = None, *, full:
     notes = [f"cycle id {c} was used by more than one cycle: the later ones are {c}#2, ..."
              for c in dict.fromkeys(assembler.reused)]
     rows.sort(key=lambda r: r.started)
-    return ReplayResult(rows, reports, problems, notes)
+    recovered = {str(path): context.recovered for path, context in contexts.items()
+                 if context.recovered}
+    return ReplayResult(rows, reports, problems, notes, recovered, accept_recovered)
 
 
 def _context(path: Path, reader: RecordingReader, problems: list[str]) -> FileContext:
+    """The file's run metadata and damage record; what is wrong with them goes to `problems`."""
+    recovered = next((recovered_from(data) for name, data in reader.metadata
+                      if name == schemas.RECOVERED_METADATA), "")
     try:
         metadata = reader.run_metadata()
     except ValueError as err:
         problems.append(f"{path}: {err}")
-        return FileContext(path, None, str(err))
-    if metadata is not None:
+        return FileContext(path, None, str(err), recovered=recovered)
+    if metadata is None:
+        problems.append(f"{path}: not a cellctl recording (it has no {schemas.RUN_METADATA} "
+                        "metadata: which software, config and calibration made it is unknown)")
+    else:
         problems += [f"{path}: run metadata altered: {p}" for p in metadata.problems()]
-    return FileContext(path, metadata)
+    return FileContext(path, metadata, recovered=recovered)
 
 
 # -- output ------------------------------------------------------------------------------------
@@ -237,7 +261,8 @@ def _cells(row: AuditRow) -> tuple[str, ...]:
     valve = "CAL" if row.kind == "calibration" else str(row.valve_code or "-")
     return (datetime.fromtimestamp(row.started).strftime("%Y-%m-%d %H:%M:%S"), row.cycle_id,
             valve, phases, row.markers, f"{row.rms_mm:.3f}" if row.rms_mm is not None else "-",
-            motion, row.replies, result, str(row.verdict))
+            motion, row.replies, result,
+            str(row.verdict) + (" (recovered copy)" if row.recovered else ""))
 
 
 def table(result: ReplayResult) -> str:
@@ -260,8 +285,13 @@ def totals(result: ReplayResult) -> list[str]:
     for report in result.files:
         if report.damaged or not report.closed:
             lines.append(report.describe())
+    for path, text in result.recovered.items():
+        touched = sum(1 for r in result.rows if r.recovered and r.file == Path(path).name)
+        lines.append(f"RECOVERED: {path}: {text}: {touched} cycle{'s' if touched != 1 else ''} "
+                     "read from it, and what it lost no verdict can see")
     lines += result.problems + [f"note: {n}" for n in result.notes]
-    lines.append("AUDIT OK" if result.ok else "AUDIT FAILED")
+    accepted = " (recovered copies accepted)" if result.recovered else ""
+    lines.append(f"AUDIT OK{accepted}" if result.ok else "AUDIT FAILED")
     return lines
 
 
@@ -275,6 +305,8 @@ def to_json(result: ReplayResult) -> str:
                    "end": f.end, "problems": f.problems} for f in result.files],
         "problems": result.problems,
         "notes": result.notes,
+        "recovered": result.recovered,
+        "accept_recovered": result.accept_recovered,
     }, indent=1)
 
 
@@ -283,11 +315,11 @@ def to_csv(result: ReplayResult) -> str:
     writer = csv.writer(out)
     writer.writerow(["time", "cycle_id", "file", "kind", "valve_code", "phases", "frames",
                      "markers", "rms_mm", "x", "y", "z", "o", "a", "t", "replies", "result",
-                     "fault", "verdict", "detail"])
+                     "fault", "verdict", "detail", "recovered"])
     for r in result.rows:
         motion = [r.motion[k] for k in "xyzoat"] if r.motion else [""] * 6
         writer.writerow([r.time, r.cycle_id, r.file, r.kind, r.valve_code,
                          ";".join(f"{k}={v}" for k, v in r.phases.items()), r.frames, r.markers,
                          "" if r.rms_mm is None else r.rms_mm, *motion, r.replies, r.result,
-                         r.fault, str(r.verdict), r.detail])
+                         r.fault, str(r.verdict), r.detail, r.recovered])
     return out.getvalue()

@@ -177,12 +177,30 @@ def _precheck(cycle: CycleRecord) -> Check | None:
                 return Verdict.ABORTED, f"calibration aborted by {name}"
         return None
     move = cycle.move()
+    lost = _moved_without_record(cycle, move is not None)
+    if lost:
+        return Verdict.UNVERIFIABLE, lost
     if move is None and cycle.solution is None and (code is None or code not in SOLVER_FAULTS):
         reason = f"ended by {cycle.fault.get('name', code)}" if cycle.fault else cycle.result
         return Verdict.NOT_SOLVED, f"no solve to check ({reason})"
     if move is not None and not cycle.measure:
         return Verdict.UNVERIFIABLE, "a motion was sent but no measure-window frames were recorded"
     return None
+
+
+def _moved_without_record(cycle: CycleRecord, motion_recorded: bool) -> str:
+    """'' unless the summary says the robot moved but what the audit needs to check that
+    move (the motion, the solution, the frames) is not in the file: lost, never `ok`."""
+    moved = cycle.summary.get("motion") if cycle.summary is not None else None
+    if moved is None:
+        return ""
+    missing = [what for what, there in (("the MOVE sent (/robot/motion)", motion_recorded),
+                                        ("the solution", cycle.solution is not None),
+                                        ("the measure-window frames", bool(cycle.measure)))
+               if not there]
+    if not missing:
+        return ""
+    return f"the summary records a MOVE, but the file lacks {' and '.join(missing)}"
 
 
 def _full(job: _Job) -> Check:

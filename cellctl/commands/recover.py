@@ -3,7 +3,8 @@
 For a file whose recorder was killed (no footer) or whose bytes were damaged: every
 readable message is copied with its channels and metadata, the copy gets a footer and
 index, and a `cellctl.recovered` metadata record says what was lost. Exit 0 when the
-copy was written (even if data were lost: the report says how much), 1 when not.
+copy was written (even if data were lost: the report says how much), 1 when not (the
+source is empty, not MCAP, or holds nothing readable: nothing is written).
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ from pathlib import Path
 from cellctl.commands import recording_problem
 from cellctl.record import schemas
 from cellctl.record.info import file_info
-from cellctl.record.recover import recover
+from cellctl.record.recover import NothingToRecover, recover
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -39,6 +40,9 @@ def run(args: argparse.Namespace) -> int:
     indexed = file_info(args.source)  # what the source's own index says it held, if any
     try:
         report = recover(args.source, args.target)
+    except NothingToRecover as err:
+        print(f"cellctl recover: {err}: no copy written", file=sys.stderr)
+        return 1
     except OSError as err:
         where = f"{err.filename}: " if err.filename else ""
         print(f"cellctl recover: {where}{err.strerror or err}", file=sys.stderr)

@@ -32,6 +32,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "end ok")
     parser.add_argument("--full", action="store_true",
                         help="re-run labelling on every cycle (slower; see docs/audits.md)")
+    parser.add_argument("--accept-recovered", action="store_true",
+                        help="a copy made by cellctl recover does not fail the audit (its "
+                        "damage is reported all the same)")
     parser.add_argument("--json", type=Path, metavar="FILE", help="write the audit as JSON "
                         "('-': stdout, instead of the table)")
     parser.add_argument("--csv", type=Path, metavar="FILE", help="write the audit as CSV "
@@ -107,7 +110,8 @@ def run(args: argparse.Namespace) -> int:
     progress = _Progress() if sys.stderr.isatty() else None
     filters = Filters(since=args.since, until=args.until, valve=args.valve,
                       faults_only=args.faults_only)
-    result = replay(paths, filters, full=args.full, progress=progress)
+    result = replay(paths, filters, full=args.full, progress=progress,
+                    accept_recovered=args.accept_recovered)
     if progress is not None:
         progress.done()
     to_stdout = "-" in (str(args.json), str(args.csv))

@@ -2,8 +2,10 @@
 
 A closed file's footer points at statistics (message counts per channel, time
 span), channel definitions and a metadata index, so its span, cycle and fault
-counts and run metadata come without reading a single chunk. A file without a
-footer (cut, or still being written) is scanned instead, and the result says so.
+counts and run metadata come from there. A file without a footer (cut, or still
+being written) is scanned instead, and the result says so. Either way every CRC
+(chunks, data section, summary) is checked: a walk of the records, cheap next to
+what a replay does, so that a changed byte is never reported as a clean file.
 """
 
 from __future__ import annotations
@@ -37,6 +39,23 @@ class FileInfo:
     problems: list[str] = field(default_factory=list)
 
     @property
+    def recovered(self) -> dict[str, str] | None:
+        """The damage record of a copy written by `cellctl recover`, else None."""
+        return self.metadata.get(schemas.RECOVERED_METADATA)
+
+    @property
+    def status(self) -> str:
+        """Who closed the file and what was checked, in words."""
+        if self.recovered is not None:
+            source = self.recovered.get("source", "?")
+            return (f"indexed, a copy written by cellctl recover from {source} "
+                    "(not the recorder's own file; see `recovered` below)")
+        if self.indexed:
+            return ("indexed (closed by the recorder), CRCs checked" if not self.problems
+                    else "indexed, but DAMAGED (see below)")
+        return self.scan_note
+
+    @property
     def cycles(self) -> int:
         return self.topics.get(schemas.CYCLE, 0)
 
@@ -64,21 +83,33 @@ class FileInfo:
             "config_sha256": run.config_sha256 if run else None,
             "recipes_sha256": run.recipes_sha256 if run else None,
             "calibration": run.calibration if run else None,
+            "format_version": run.format_version if run else None,
+            "status": self.status,
+            "recovered": self.recovered,
             "metadata_records": sorted(self.metadata),
             "problems": self.problems,
         }
 
 
 def file_info(path: Path, scan: bool = False) -> FileInfo:
-    """Summary-based info; scans when there is no usable summary or `scan` is asked."""
-    if not scan:
-        try:
-            return _from_summary(path)
-        except (McapError, ValueError, struct.error, OSError, KeyError) as err:
-            note = f"no usable summary ({err or type(err).__name__}): scanned the file"
-    else:
-        note = "scanned on request"
-    return _from_scan(path, note)
+    """Summary-based info; scans when there is no usable summary or `scan` is asked. Every
+    CRC is checked in both cases (the records are walked), and a summary that disagrees
+    with the records it indexes is a problem."""
+    walked = _from_scan(path, "scanned on request")
+    if scan:
+        return walked
+    try:
+        info = _from_summary(path)
+    except (McapError, ValueError, struct.error, OSError, KeyError) as err:
+        walked.scan_note = "; ".join(filter(None, (
+            f"no usable summary ({err or type(err).__name__}): scanned the file",
+            walked.scan_note.partition("; ")[2])))
+        return walked
+    info.problems = walked.problems
+    if not walked.problems and info.messages != walked.messages:
+        info.problems.append(f"the summary counts {info.messages} messages, the records hold "
+                             f"{walked.messages}")
+    return info
 
 
 def _from_summary(path: Path) -> FileInfo:

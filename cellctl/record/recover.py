@@ -19,8 +19,13 @@ from cellctl.record import schemas
 from cellctl.record.reader import ReadReport, RecordingReader
 
 
+class NothingToRecover(ValueError):
+    """The source holds no metadata and no message: a copy would be an empty recording."""
+
+
 def recover(source: Path, target: Path) -> ReadReport:
-    """Copy what `source` holds to `target` (created; never overwritten); the read report."""
+    """Copy what `source` holds to `target` (created; never overwritten); the read report.
+    Raises NothingToRecover, writing nothing, when there is nothing to copy."""
     if target.exists():
         raise FileExistsError(f"{target}: exists, will not overwrite")
     reader = RecordingReader(source)
@@ -47,9 +52,12 @@ def recover(source: Path, target: Path) -> ReadReport:
                         msg.topic, info.message_encoding, schema_ids[key])
                 writer.add_message(channels[msg.topic], log_time=msg.log_time, data=msg.data,
                                    publish_time=msg.log_time, sequence=msg.sequence)
+            report = reader.report
+            if not reader.metadata and not report.messages:
+                raise NothingToRecover(f"{source}: nothing readable (no metadata, no message): "
+                                       + (report.end or "; ".join(report.problems)))
             for name, data in reader.metadata[copied:]:
                 writer.add_metadata(name, data)
-            report = reader.report
             writer.add_metadata(schemas.RECOVERED_METADATA, {
                 "source": str(source),
                 "source_bytes": str(report.size),
@@ -67,3 +75,11 @@ def recover(source: Path, target: Path) -> ReadReport:
     finally:
         tmp.unlink(missing_ok=True)
     return reader.report
+
+
+def recovered_from(metadata: dict[str, str]) -> str:
+    """A `cellctl.recovered` record in words: the source and what reading it lost."""
+    read, size = metadata.get("bytes_read", "?"), metadata.get("source_bytes", "?")
+    lost = [text for text in (metadata.get("end", ""), metadata.get("problems", "")) if text]
+    return (f"recovered copy of {metadata.get('source', '?')} ({read} of {size} bytes read"
+            + (f"; {'; '.join(lost)}" if lost else "") + ")")
