@@ -50,6 +50,9 @@ class FileInfo:
             source = self.recovered.get("source", "?")
             return (f"indexed, a copy written by cellctl recover from {source} "
                     "(not the recorder's own file; see `recovered` below)")
+        if schemas.RUN_METADATA not in self.metadata:
+            return ("indexed" if self.indexed else self.scan_note) + (
+                ": NOT A CELLCTL RECORDING (no run metadata: cellctl did not write it)")
         if self.indexed:
             return ("indexed (closed by the recorder), CRCs checked" if not self.problems
                     else "indexed, but DAMAGED (see below)")

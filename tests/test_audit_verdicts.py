@@ -1,0 +1,275 @@
+"""Issue 13, items 1 and 6: verdicts that say what is known, and the recording format versions.
+
+Every file here is made by the recorder (SyntheticCell) and then damaged, cut or recovered,
+or written by the plain mcap writer without cellctl's metadata; tests/data holds a small
+file of each format version (format-v1.mcap was written by the code at commit 82f9c85).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import struct
+from pathlib import Path
+
+import pytest
+import zstandard
+from mcap.writer import Writer
+from synthetic import SyntheticCell, example_config
+
+from cellctl.audit.replay import replay
+from cellctl.audit.verify import Verdict
+from cellctl.cli import main
+from cellctl.config import CellConfig
+from cellctl.record import Recorder, RunMetadata, payloads, schemas
+from cellctl.record.info import file_info
+from cellctl.record.metadata import FORMAT_VERSION, FORMAT_VERSIONS
+from cellctl.record.reader import MAGIC
+
+DATA = Path(__file__).parent / "data"
+_CHUNK_OP, _DATA_END_OP = 0x06, 0x0F
+
+
+@pytest.fixture(scope="module")
+def config() -> CellConfig:
+    return example_config()
+
+
+def _record(path: Path, config: CellConfig, chunk_bytes: int = 1 << 20) -> Path:
+    metadata = RunMetadata.for_run(config.config_text, config.recipes_json())
+    with Recorder(path, metadata, chunk_bytes=chunk_bytes) as recorder:
+        cell = SyntheticCell(recorder, config)
+        cell.calibrate(frames=30)
+        for code, outcome in ((101, "ok"), (102, "ok"), (103, "markers"), (104, "ok")):
+            cell.cycle(code, outcome, frames=5)  # type: ignore[arg-type]
+    assert recorder.path is not None
+    return recorder.path
+
+
+@pytest.fixture(scope="module")
+def small_chunks(tmp_path_factory: pytest.TempPathFactory, config: CellConfig) -> Path:
+    """A recording whose cycles span several chunks, as a long window does on a cell."""
+    return _record(tmp_path_factory.mktemp("chunks"), config, chunk_bytes=512)
+
+
+def _chunks(data: bytes) -> list[tuple[int, int, bytes]]:
+    """(offset, record length, decompressed records) of every chunk of an MCAP file."""
+    found, offset = [], 8
+    while offset + 9 <= len(data):
+        opcode, length = struct.unpack_from("<BQ", data, offset)
+        if opcode == _CHUNK_OP:
+            body = data[offset + 9: offset + 9 + length]
+            size = struct.unpack_from("<Q", body, 16)[0]
+            name_length = struct.unpack_from("<I", body, 28)[0]
+            start = 32 + name_length + 8
+            raw = zstandard.ZstdDecompressor().decompress(body[start:], max_output_size=size)
+            found.append((offset, length, raw))
+        if opcode == _DATA_END_OP:
+            break
+        offset += 9 + length
+    return found
+
+
+def _lose_all_but_the_summary(path: Path, cycle_id: str) -> Path:
+    """Damage every chunk holding a message of `cycle_id` except the one with its summary."""
+    data = bytearray(path.read_bytes())
+    tag = f'"cycle_id":"{cycle_id}"'.encode()
+    hit = 0
+    for offset, length, raw in _chunks(bytes(data)):
+        if tag in raw and b'"result":' not in raw:
+            data[offset + 9 + length - 20] ^= 0xFF  # inside the compressed records
+            hit += 1
+    assert hit, "the cycle's messages span more than its summary's chunk"
+    damaged = path.with_name(f"lost-{cycle_id}.mcap")
+    damaged.write_bytes(data)
+    return damaged
+
+
+def _foreign(path: Path) -> Path:
+    """An MCAP file with a cellctl topic, written by the plain mcap writer: no run metadata."""
+    with open(path, "wb") as stream:
+        writer = Writer(stream)
+        writer.start(profile="", library="someone else")
+        schema = writer.register_schema("x", "jsonschema", b"{}")
+        channel = writer.register_channel(schemas.CYCLE, "json", schema)
+        writer.add_message(channel, log_time=1, publish_time=1, data=json.dumps(
+            {"cycle_id": "c1", "result": "ok", "motion": None}).encode())
+        writer.finish()
+    return path
+
+
+def test_a_file_without_run_metadata_is_not_a_cellctl_recording(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    foreign = _foreign(tmp_path / "foreign.mcap")
+    result = replay([foreign])
+    assert not result.ok
+    assert any("not a cellctl recording" in p for p in result.problems)
+    assert main(["replay", str(foreign)]) == 1
+    assert "not a cellctl recording" in capsys.readouterr().out
+    assert main(["info", str(foreign)]) == 1
+    out = capsys.readouterr().out
+    assert "NOT A CELLCTL RECORDING" in out and "closed by the recorder" not in out
+
+
+def test_a_foreign_file_with_no_audited_topic_is_not_a_cellctl_recording(tmp_path: Path) -> None:
+    path = tmp_path / "other.mcap"
+    with open(path, "wb") as stream:
+        writer = Writer(stream)
+        writer.start(profile="", library="someone else")
+        channel = writer.register_channel("/imu", "json", 0)
+        writer.add_message(channel, log_time=1, publish_time=1, data=b"{}")
+        writer.finish()
+    result = replay([path])
+    assert not result.ok and result.rows == []
+    assert any("not a cellctl recording" in p for p in result.problems)
+
+
+def test_a_summary_s_move_without_its_records_is_unverifiable(small_chunks: Path) -> None:
+    damaged = _lose_all_but_the_summary(small_chunks, "c000002")
+    result = replay([damaged])
+    row = next(r for r in result.rows if r.cycle_id == "c000002")
+    assert row.result == "ok" and row.verdict == Verdict.UNVERIFIABLE
+    assert "summary records a MOVE" in row.detail and "the solution" in row.detail
+    assert not result.ok
+    others = {r.cycle_id: r.verdict for r in result.rows if r.cycle_id != "c000002"}
+    assert others["c000001"] == Verdict.VERIFIED and others["c000004"] == Verdict.VERIFIED
+
+
+def test_a_recovered_copy_reports_its_damage_on_every_cycle_and_fails(
+        small_chunks: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    damaged = _lose_all_but_the_summary(small_chunks, "c000002")
+    copy = tmp_path / "copy.mcap"
+    assert main(["recover", str(damaged), str(copy)]) == 0
+    capsys.readouterr()
+    result = replay([copy])
+    assert str(copy) in result.recovered and "CRC" in result.recovered[str(copy)]
+    assert result.rows and all(r.recovered for r in result.rows)
+    lost = next(r for r in result.rows if r.cycle_id == "c000002")
+    assert lost.verdict == Verdict.UNVERIFIABLE  # the issue's case: was "not solved", AUDIT OK
+    assert not result.ok
+    # accepting the copy does not make the lost cycle verifiable
+    assert not replay([copy], accept_recovered=True).ok
+    assert main(["replay", str(copy), "--accept-recovered"]) == 1
+    out = capsys.readouterr().out
+    assert "RECOVERED:" in out and "(recovered copy)" in out and "AUDIT FAILED" in out
+    assert main(["info", str(copy)]) == 0
+    out = capsys.readouterr().out
+    assert "cellctl recover" in out and "closed by the recorder" not in out
+    assert "recovered: recovered copy of" in out
+
+
+def test_accept_recovered_passes_a_clean_copy_and_still_prints_it(
+        small_chunks: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(small_chunks.read_bytes()[:-3000])  # killed: the footer never written
+    copy = tmp_path / "copy.mcap"
+    assert main(["recover", str(cut), str(copy)]) == 0
+    capsys.readouterr()
+    assert main(["replay", str(copy)]) == 1
+    assert "AUDIT FAILED" in capsys.readouterr().out
+    assert main(["replay", str(copy), "--accept-recovered"]) == 0
+    out = capsys.readouterr().out
+    assert "RECOVERED:" in out and "AUDIT OK (recovered copies accepted)" in out
+    assert main(["replay", str(copy), "--accept-recovered", "--json", "-"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["recovered"] and all(c["recovered"] for c in doc["cycles"])
+
+
+@pytest.mark.parametrize("content", [b"", b"hello, not a recording\n",
+                                     MAGIC + b"garbage that is no record"])
+def test_recover_of_nothing_readable_exits_1_and_writes_nothing(
+        tmp_path: Path, content: bytes, capsys: pytest.CaptureFixture[str]) -> None:
+    source = tmp_path / "in.mcap"
+    source.write_bytes(content)
+    target = tmp_path / "out.mcap"
+    assert main(["recover", str(source), str(target)]) == 1
+    assert "cellctl recover:" in capsys.readouterr().err
+    assert not target.exists() and list(tmp_path.iterdir()) == [source]
+
+
+def test_info_checks_every_crc_without_being_asked(
+        small_chunks: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    data = small_chunks.read_bytes()
+    assert main(["info", str(small_chunks)]) == 0
+    assert "indexed (closed by the recorder), CRCs checked" in capsys.readouterr().out
+    offset, length, _ = _chunks(data)[3]
+    chunk = bytearray(data)
+    chunk[offset + 9 + length - 20] ^= 0x01
+    (tmp_path / "chunk.mcap").write_bytes(chunk)
+    summary = bytearray(data)
+    summary_start = struct.unpack_from("<Q", data, len(data) - 8 - 20)[0]
+    summary[summary_start + 20] ^= 0x01  # a byte of the summary section, not the footer
+    (tmp_path / "summary.mcap").write_bytes(summary)
+    for name, says in (("chunk", "chunk"), ("summary", "summary CRC mismatch")):
+        info = file_info(tmp_path / f"{name}.mcap")
+        assert any(says in p for p in info.problems), (name, info.problems)
+        assert main(["info", str(tmp_path / f"{name}.mcap")]) == 1
+        out = capsys.readouterr().out
+        assert "DAMAGE" in out and "closed by the recorder)" not in out
+
+
+def test_info_says_when_no_calibration_was_in_force_at_file_open(
+        small_chunks: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["info", str(small_chunks)]) == 0
+    out = capsys.readouterr().out
+    assert "calibration: none at file open" in out
+    assert f"recording format {FORMAT_VERSION}" in out
+
+
+# -- format versions ---------------------------------------------------------------------------
+
+
+def test_the_recorder_writes_today_s_format_version(small_chunks: Path) -> None:
+    run = file_info(small_chunks).run()
+    assert run is not None and run.format_version == FORMAT_VERSION == max(FORMAT_VERSIONS)
+    assert RunMetadata.from_mcap(run.to_mcap()) == run
+
+
+@pytest.mark.parametrize("version", sorted(FORMAT_VERSIONS))
+def test_every_format_version_written_so_far_replays(version: int) -> None:
+    path = DATA / f"format-v{version}.mcap"
+    assert path.stat().st_size < 100_000
+    run = file_info(path).run()
+    assert run is not None and run.format_version == version
+    result = replay([path])
+    assert result.ok, result.problems
+    got = {r.cycle_id: r.verdict for r in result.rows}
+    assert got == {"cal-0": Verdict.VERIFIED, "c000001": Verdict.VERIFIED,
+                   "c000002": Verdict.VERIFIED, "c000003": Verdict.FAULT_REPRODUCED,
+                   "c000004": Verdict.FAULT_REPRODUCED, "c000005": Verdict.VERIFIED}
+    # the older solutions are brought to today's shape, so the batch path takes them too
+    moved = [r for r in result.rows if r.motion is not None]
+    assert moved and all(r.detail == "re-solved (batch)" for r in moved)
+
+
+def test_a_version_1_file_has_no_format_version_and_its_solutions_are_upgraded() -> None:
+    from cellctl.record.reader import RecordingReader
+
+    reader = RecordingReader(DATA / "format-v1.mcap", topics={schemas.SOLUTION})
+    raw = [m.data for m in reader]
+    assert reader.metadata and "format_version" not in dict(reader.metadata)[schemas.RUN_METADATA]
+    old = json.loads(raw[0])["solution"]
+    assert "used_frames" not in old
+    today = payloads.codecs_for(1)[schemas.SOLUTION].decode(raw[0])["solution"]
+    assert today["used_frames"] == list(range(old["frames_total"]))
+    assert today["rejected"] == []
+    stringly = json.loads(raw[0])
+    stringly["solution"]["rejected"] = ["frame 2: markers 3.10 mm from the other frames'"]
+    upgraded = payloads.codecs_for(1)[schemas.SOLUTION].decode(json.dumps(stringly).encode())
+    assert upgraded["solution"]["rejected"] == [
+        {"frame": 2, "reason": "markers 3.10 mm from the other frames'"}]
+    assert 2 not in upgraded["solution"]["used_frames"]
+    assert payloads.codecs_for(FORMAT_VERSION) == payloads.CODECS
+
+
+def test_a_format_version_newer_than_this_cellctl_fails_with_its_name(
+        tmp_path: Path, config: CellConfig) -> None:
+    newer = dataclasses.replace(RunMetadata.for_run(config.config_text, config.recipes_json()),
+                                format_version=FORMAT_VERSION + 1)
+    with Recorder(tmp_path, newer) as recorder:
+        SyntheticCell(recorder, config).calibrate(frames=30)
+    assert recorder.path is not None
+    result = replay([recorder.path])
+    assert not result.ok
+    assert any(f"format version {FORMAT_VERSION + 1} is not one this cellctl reads" in p
+               for p in result.problems), result.problems
