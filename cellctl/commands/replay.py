@@ -3,7 +3,8 @@
 Every cycle is solved again from its recorded frames, recipe and calibration with the
 config the cell ran with, and compared with the motion sent (1e-6 mm / deg); a faulted
 cycle must fault again with the same code. Exit 0 when everything verifies, 1 when any
-cycle does not or any data are unreadable, 2 on bad arguments.
+cycle does not, any data are unreadable, a file is not a cellctl recording, or one is a
+recovered copy (unless --accept-recovered), 2 on bad arguments (docs/audits.md).
 """
 
 from __future__ import annotations
