@@ -216,6 +216,18 @@ def test_info_says_when_no_calibration_was_in_force_at_file_open(
     assert f"recording format {FORMAT_VERSION}" in out
 
 
+def test_info_fails_on_altered_run_metadata(tmp_path: Path, config: CellConfig,
+                                            capsys: pytest.CaptureFixture[str]) -> None:
+    altered = dataclasses.replace(RunMetadata.for_run(config.config_text, config.recipes_json()),
+                                  config_sha256="0" * 64)
+    with Recorder(tmp_path, altered) as recorder:
+        SyntheticCell(recorder, config).calibrate(frames=30)
+    assert recorder.path is not None
+    assert main(["info", str(recorder.path)]) == 1
+    assert "METADATA ALTERED" in capsys.readouterr().out
+    assert not replay([recorder.path]).ok
+
+
 # -- format versions ---------------------------------------------------------------------------
 
 

@@ -1,9 +1,10 @@
-"""`cellctl info FILE...`: what a recording holds, from its index, without reading it all.
+"""`cellctl info FILE...`: what a recording holds, from its index, with every CRC checked.
 
 Span, message and cycle counts, faults, the software and config that wrote it. A file
 without a footer (the recorder was killed, or is still writing) is scanned instead and
 the output says so; every CRC is checked either way. Exit 0, or 1 when a file cannot be
-read, is damaged, or is not a cellctl recording (no run metadata).
+read, is damaged, is not a cellctl recording (no run metadata) or its metadata was
+altered (a text that no longer matches its hash).
 """
 
 from __future__ import annotations
@@ -81,7 +82,8 @@ def run(args: argparse.Namespace) -> int:
             status = 1
             continue
         info = file_info(path, scan=args.scan)
-        if info.problems or info.run() is None:
+        run = info.run()
+        if info.problems or run is None or run.problems():
             status = 1
         if args.json:
             print(json.dumps(info.to_dict()))
