@@ -369,7 +369,10 @@ def test_a_cycle_end_is_on_disk_without_waiting_for_the_flush(tmp_path: Path,
             if found:
                 break
             time.sleep(0.01)
-        assert found == [{"cycle_id": "c1", "result": "ok"}]
+        # the summary as given, sealing the chain link of the one transition before it
+        assert [{k: v for k, v in m.items() if k != "chain"} for m in found] == [
+            {"cycle_id": "c1", "result": "ok"}]
+        assert found[0]["chain"]["messages"] == 1
 
 
 def test_events_after_an_idle_stretch_are_written_at_once_not_at_the_tick(

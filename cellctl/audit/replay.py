@@ -20,11 +20,15 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any
 
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
+
+from cellctl.audit import trail as chain_audit
 from cellctl.audit.cycles import TOPICS, Assembler, CycleRecord, FileContext
 from cellctl.audit.verify import FAILING, Check, Verdict, Verifier
 from cellctl.record.payloads import FaultInfo
 from cellctl.record.reader import ReadReport, RecordingReader
 from cellctl.record.rotation import FILE_SUFFIX, recording_files
+from cellctl.record.schemas import RUN_METADATA
 
 _BATCH = 512
 _RESULT_WIDTH = 60
@@ -64,6 +68,8 @@ class AuditRow:
     fault: str
     verdict: Verdict
     detail: str
+    #: the hash chain's word on the cycle: "ok", a break, or "none" (a file without the chain)
+    chain: str = "ok"
 
     @property
     def time(self) -> str:
@@ -75,7 +81,7 @@ class AuditRow:
             "valve_code": self.valve_code, "phases": self.phases, "frames": self.frames,
             "markers": self.markers, "rms_mm": self.rms_mm, "motion": self.motion,
             "replies": self.replies, "result": self.result, "fault": self.fault,
-            "verdict": str(self.verdict), "detail": self.detail,
+            "verdict": str(self.verdict), "detail": self.detail, "chain": self.chain,
         }
 
 
@@ -85,6 +91,7 @@ class ReplayResult:
     files: list[ReadReport]
     problems: list[str]  #: unreadable messages, altered metadata, late messages
     notes: list[str] = field(default_factory=list)  #: worth knowing, not failing the audit
+    chain: chain_audit.ChainReport = field(default_factory=chain_audit.ChainReport)
 
     @property
     def counts(self) -> Counter[str]:
@@ -92,7 +99,7 @@ class ReplayResult:
 
     @property
     def ok(self) -> bool:
-        return (not self.problems and not any(f.damaged for f in self.files)
+        return (not self.problems and self.chain.ok and not any(f.damaged for f in self.files)
                 and not any(r.verdict in FAILING for r in self.rows))
 
 
@@ -161,8 +168,10 @@ def audit_row(cycle: CycleRecord, check: Check) -> AuditRow:
 
 
 def replay(paths: Sequence[Path | str], filters: Filters | None = None, *, full: bool = False,
-           progress: Progress | None = None) -> ReplayResult:
-    """Read `paths` in order, assemble the cycles, filter and verify them."""
+           progress: Progress | None = None,
+           public_key: Ed25519PublicKey | None = None) -> ReplayResult:
+    """Read `paths` in order, assemble the cycles, filter and verify them; judge the hash
+    chain over all of them (its heads' signatures with `public_key`, when given)."""
     keep = (filters or Filters()).keep
     verifier = Verifier(full=full)
     assembler = Assembler()
@@ -170,6 +179,7 @@ def replay(paths: Sequence[Path | str], filters: Filters | None = None, *, full:
     reports: list[ReadReport] = []
     problems: list[str] = []
     pending: list[CycleRecord] = []
+    trails: list[chain_audit.FileTrail] = []
 
     def verify_pending() -> None:
         rows.extend(audit_row(c, v) for c, v in
@@ -183,13 +193,19 @@ def replay(paths: Sequence[Path | str], filters: Filters | None = None, *, full:
 
     feed = assembler.feed
     for index, path in enumerate(map(Path, paths)):
-        reader = RecordingReader(path, topics=TOPICS)
+        reader = RecordingReader(path, topics=TOPICS | chain_audit.TOPICS)
         started = False
+        trail = chain_audit.FileTrail(path, None)
         for batch in reader.batches():  # a chunk at a time: a cycle's messages, mostly
             if not started:  # metadata records precede the first message
                 assembler.start_file(_context(path, reader, problems))
+                trail = chain_audit.FileTrail(path, _run_record(reader))
                 started = True
             for msg in batch:
+                if msg.topic in chain_audit.TOPICS:
+                    trail.feed(msg)
+                if msg.topic not in TOPICS:
+                    continue
                 try:
                     ended = feed(msg)
                 except (ValueError, KeyError, TypeError) as err:
@@ -201,6 +217,10 @@ def replay(paths: Sequence[Path | str], filters: Filters | None = None, *, full:
             if progress is not None:
                 progress(index, len(paths), len(rows) + len(pending))
         reports.append(reader.report)
+        if not started:
+            trail = chain_audit.FileTrail(path, _run_record(reader))
+        trail.finish(reader.metadata)
+        trails.append(trail)
     take(assembler.finish())
     verify_pending()
     if assembler.late:
@@ -208,7 +228,15 @@ def replay(paths: Sequence[Path | str], filters: Filters | None = None, *, full:
     notes = [f"cycle id {c} was used by more than one cycle: the later ones are {c}#2, ..."
              for c in dict.fromkeys(assembler.reused)]
     rows.sort(key=lambda r: r.started)
-    return ReplayResult(rows, reports, problems, notes)
+    chain = chain_audit.judge(trails, public_key)
+    unchained = {t.path.name for t in trails if t.previous is None}
+    for row in rows:
+        row.chain = chain.cycles.get(row.cycle_id, "none" if row.file in unchained else "ok")
+    return ReplayResult(rows, reports, problems, notes + chain.notes, chain)
+
+
+def _run_record(reader: RecordingReader) -> dict[str, str] | None:
+    return next((data for name, data in reader.metadata if name == RUN_METADATA), None)
 
 
 def _context(path: Path, reader: RecordingReader, problems: list[str]) -> FileContext:
@@ -260,7 +288,10 @@ def totals(result: ReplayResult) -> list[str]:
     for report in result.files:
         if report.damaged or not report.closed:
             lines.append(report.describe())
-    lines += result.problems + [f"note: {n}" for n in result.notes]
+    lines.append(result.chain.summary())
+    lines += [f"  {name}: {verdict}" for name, verdict in result.chain.files.items()
+              if not verdict.startswith("OK")]
+    lines += result.problems + result.chain.problems + [f"note: {n}" for n in result.notes]
     lines.append("AUDIT OK" if result.ok else "AUDIT FAILED")
     return lines
 
@@ -275,6 +306,9 @@ def to_json(result: ReplayResult) -> str:
                    "end": f.end, "problems": f.problems} for f in result.files],
         "problems": result.problems,
         "notes": result.notes,
+        "chain": {"ok": result.chain.ok, "links": result.chain.links,
+                  "signature": result.chain.signature, "files": result.chain.files,
+                  "problems": result.chain.problems},
     }, indent=1)
 
 

@@ -3,7 +3,9 @@
 Every cycle is solved again from its recorded frames, recipe and calibration with the
 config the cell ran with, and compared with the motion sent (1e-6 mm / deg); a faulted
 cycle must fault again with the same code. Exit 0 when everything verifies, 1 when any
-cycle does not or any data are unreadable, 2 on bad arguments.
+cycle does not, any data are unreadable or the hash chain is broken (a cycle or file
+deleted, reordered or edited; a head signature that does not verify with --public-key),
+2 on bad arguments.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from pathlib import Path
 
 from cellctl.audit.replay import Filters, expand_paths, replay, table, to_csv, to_json, totals
 from cellctl.commands import recording_problem
+from cellctl.record.trail import load_public_key
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -32,6 +35,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "end ok")
     parser.add_argument("--full", action="store_true",
                         help="re-run labelling on every cycle (slower; see docs/audits.md)")
+    parser.add_argument("--public-key", type=Path, metavar="FILE",
+                        help="the cell's recording_key.pub.pem: check the chain heads' "
+                        "signatures with it (without it: 'signature not checked')")
     parser.add_argument("--json", type=Path, metavar="FILE", help="write the audit as JSON "
                         "('-': stdout, instead of the table)")
     parser.add_argument("--csv", type=Path, metavar="FILE", help="write the audit as CSV "
@@ -100,6 +106,12 @@ def run(args: argparse.Namespace) -> int:
     named = [recording_problem(p) for p in args.paths if not p.is_dir()]
     if any(named):
         return _error(args, [p for p in named if p])
+    public_key = None
+    if args.public_key is not None:
+        try:
+            public_key = load_public_key(args.public_key)
+        except (OSError, ValueError) as err:
+            return _error(args, [f"--public-key: {err}"])
     paths = expand_paths(args.paths)
     if not paths:
         where = ", ".join(str(p) for p in args.paths)
@@ -107,7 +119,7 @@ def run(args: argparse.Namespace) -> int:
     progress = _Progress() if sys.stderr.isatty() else None
     filters = Filters(since=args.since, until=args.until, valve=args.valve,
                       faults_only=args.faults_only)
-    result = replay(paths, filters, full=args.full, progress=progress)
+    result = replay(paths, filters, full=args.full, progress=progress, public_key=public_key)
     if progress is not None:
         progress.done()
     to_stdout = "-" in (str(args.json), str(args.csv))

@@ -24,6 +24,7 @@ import numpy as np
 import orjson
 
 from cellctl.record import schemas
+from cellctl.record.chain import ChainField
 from cellctl.transform import FloatArray, Oat
 
 Window = Literal["calibration", "measure"]
@@ -139,6 +140,7 @@ class CycleSummary(TypedDict):
     motion: NotRequired[OatDict | None]
     duration_s: NotRequired[float | None]
     unrecorded_cycles: NotRequired[int]
+    chain: NotRequired[ChainField]  #: the hash chain link it seals (cellctl.record.chain)
 
 
 class RecipeTable(TypedDict):
@@ -388,7 +390,7 @@ _SUMMARY: Spec = (("cycle_id", (str,)), ("result", frozenset({"ok", "fault", "ab
                   ("ended", _OPTIONAL_TIME), ("phases", (dict, _Absent)),
                   ("fault", (dict, type(None), _Absent)),
                   ("duration_s", (int, float, type(None), _Absent)),
-                  ("unrecorded_cycles", (int, _Absent)))
+                  ("unrecorded_cycles", (int, _Absent)), ("chain", (dict, _Absent)))
 _FAULT_INFO: Spec = (("reason", (str,)), ("name", (str, _Absent)), ("code", (int, _Absent)))
 
 

@@ -9,7 +9,7 @@ around them. The Recorder asks `due` after each cycle end and flush tick, and ca
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
@@ -111,11 +111,15 @@ def _size(path: Path) -> int:
         return 0
 
 
-def prune(log_dir: Path, open_file: Path, retention: Retention, open_reserve: int) -> list[Path]:
+def prune(log_dir: Path, open_file: Path, retention: Retention, open_reserve: int,
+          before_delete: Callable[[Path], object] | None = None) -> list[Path]:
     """Delete what `retention` dooms in `log_dir` (`open_file` is never a candidate);
-    the files deleted. A file that cannot be deleted is logged and left."""
+    the files deleted. A file that cannot be deleted is logged and left. `before_delete`
+    sees each file before it goes (the recorder's chain reads its last head)."""
     deleted = []
     for old in retention.doomed(stored_files(log_dir, open_file), open_reserve):
+        if before_delete is not None:
+            before_delete(old.path)
         try:
             old.path.unlink()
         except OSError as err:

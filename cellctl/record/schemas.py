@@ -249,6 +249,9 @@ TOPICS: tuple[Topic, ...] = (
             "unrecorded_cycles": {"type": "integer", "minimum": 1,
                                   "description": "cycles before this one the recorder could"
                                                  " not write (recording.required = false)"},
+            "chain": _obj({"previous": _STRING, "digest": _STRING, "messages": _INT,
+                           "hash": _STRING}, required=("previous", "digest", "messages", "hash"),
+                          title="the hash chain link this summary seals (docs/audits.md)"),
         },
         required=("cycle_id", "result"))),
     Topic(RECIPES, "cellctl.RecipeTable", _obj(

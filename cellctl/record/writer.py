@@ -55,7 +55,15 @@ from cellctl.record.payloads import (
     encode,
     oat_dict,
 )
-from cellctl.record.rotation import Retention, Rotation, file_name, prune
+from cellctl.record.rotation import Retention, Rotation, file_name, prune, recording_files
+from cellctl.record.chain import PrunedFile
+from cellctl.record.trail import (
+    HEAD_RECORD,
+    PRUNED_RECORD,
+    Trail,
+    describe_pruned,
+    load_or_create_key,
+)
 from cellctl.transform import Oat
 
 log = structlog.get_logger()
@@ -117,8 +125,10 @@ class RecorderHealth:
 class _File:
     """One open MCAP file: channels for every topic, run metadata, chunk flushes."""
 
-    def __init__(self, path: Path, metadata: dict[str, str], chunk_bytes: int) -> None:
+    def __init__(self, path: Path, metadata: dict[str, str], chunk_bytes: int,
+                 trail: Trail) -> None:
         self.path = path
+        self.trail = trail
         self.stream: IO[bytes] = open(path, "xb")  # noqa: SIM115 - closed in close()
         try:
             self.writer = Writer(self.stream, chunk_size=chunk_bytes,
@@ -155,15 +165,26 @@ class _File:
     def flush(self, fsync: bool) -> None:
         """Finish the chunk in progress so a reader (or a crash) sees it."""
         self.writer.flush()
+        self._write_head(sign=False)
         if fsync:
             os.fsync(self.stream.fileno())
         self.dirty = False
+
+    def _write_head(self, sign: bool) -> None:
+        """The chain head after the chunk just finished (cellctl.record.trail): what a restart
+        continues from, signed when due."""
+        head = self.trail.head_record(self.path.name, self.stream.tell(), sign=sign)
+        if head is not None:
+            self.writer.add_metadata(HEAD_RECORD, head)
+            self.stream.flush()
 
     def size(self) -> int:
         return self.stream.tell()
 
     def close(self) -> None:
         try:
+            self.writer.flush()
+            self._write_head(sign=True)
             self.writer.finish()
             self.stream.flush()
             os.fsync(self.stream.fileno())
@@ -188,6 +209,7 @@ class Recorder:
         chunk_bytes: int = 1 * MiB,
         markers_hz: float = 20.0,
         reserve_bytes: int = 0,
+        signing_key: Path | None = None,
     ) -> None:
         if queue_size < 1:
             raise ValueError("queue_size must be positive")
@@ -200,6 +222,9 @@ class Recorder:
         #: free space below this is LOW_SPACE (checked at each open and flush tick; 0: never)
         self._reserve_bytes = reserve_bytes
         self._health = RecorderHealth()
+        #: the Ed25519 key that signs the chain heads (cellctl.record.trail; None: unsigned)
+        self._signing_key = signing_key
+        self._trail = Trail(None)
         #: /markers is a view for people: at most this rate per window (<= 0: every frame)
         self._markers_ns = int(1e9 / markers_hz) if markers_hz > 0 else 0
         self._markers_last: dict[str, int] = {}
@@ -239,6 +264,10 @@ class Recorder:
         if self._thread is not None or self._closed:
             raise RuntimeError("a Recorder starts once")
         self._log_dir.mkdir(parents=True, exist_ok=True)
+        self._trail = Trail(load_or_create_key(self._signing_key)
+                            if self._signing_key is not None else None)
+        newest = recording_files(self._log_dir)
+        self._trail.resume(newest[-1] if newest else None)
         self._open_file()
         self._thread = threading.Thread(target=self._run, name="cellctl-recorder", daemon=True)
         self._thread.start()
@@ -449,6 +478,7 @@ class Recorder:
                     self.stats.dropped += 1
                 return
             assert self._file is not None
+            messages[0] = (topic, self._trail.chain(topic, t_ns, messages[0][1]))
             for name, data in messages:
                 self._file.add(name, t_ns, data)
             self.stats.written += len(messages)
@@ -492,7 +522,7 @@ class Recorder:
     def _tick(self, now: float) -> None:
         try:
             self._report_drops()
-            if self._file is not None and self._file.dirty:
+            if self._file is not None and (self._file.dirty or self._trail.unsigned):
                 self._file.flush(fsync=False)
             self._maybe_split(now)
             if self._file is not None:
@@ -553,8 +583,9 @@ class Recorder:
         self._file_index += 1
         record = self._metadata.to_mcap()
         record.update(run_id=self._run_id, file_index=str(self._file_index),
-                      opened_utc=t.isoformat(), previous_file=self.path.name if self.path else "")
-        self._file = _File(path, record, self._chunk_bytes)
+                      opened_utc=t.isoformat(), previous_file=self.path.name if self.path else "",
+                      **self._trail.open_file())
+        self._file = _File(path, record, self._chunk_bytes, self._trail)
         self.path = path
         self.stats.files += 1
         self.stats.written += 1  # the "recording opened" line
@@ -569,7 +600,12 @@ class Recorder:
                                encode(foxglove.frame_transforms(time.time_ns(), frames)))
                 self.stats.written += 1
         # only now that the new file is open: a failed open deletes nothing
-        prune(self._log_dir, path, self._retention, open_reserve=self._rotation.split_bytes)
+        described: dict[Path, PrunedFile] = {}
+        for old in prune(self._log_dir, path, self._retention,
+                         open_reserve=self._rotation.split_bytes,
+                         before_delete=lambda p: described.update({p: describe_pruned(p)})):
+            # retention is not tampering: the chain records what went
+            self._file.writer.add_metadata(PRUNED_RECORD, self._trail.pruned(described[old]))
 
     def _close_file(self) -> None:
         f, self._file = self._file, None

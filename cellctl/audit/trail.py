@@ -1,0 +1,203 @@
+"""The audit of the hash chain: is every file, every cycle and every deletion accounted for?
+
+`FileTrail` refolds one file's chained messages as replay reads them and collects its
+links, signed heads and retention entries. `judge` orders the files by the chain (the
+link each file continues from), not by their names, so a clock jump is no break; it
+finds cycles deleted, reordered or edited (cellctl.record.chain.check_links), a file
+missing (its successor continues from a link no file and no retention entry holds,
+and the file its metadata names is not on disk), and checks the heads' Ed25519
+signatures with the auditor's public key, or says plainly that it did not.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
+
+from cellctl.record import schemas
+from cellctl.record.chain import (
+    CHAINED_TOPICS,
+    GENESIS,
+    Break,
+    Digest,
+    Link,
+    check_links,
+    read_link,
+    read_pruned,
+)
+from cellctl.record.payloads import loads
+from cellctl.record.reader import RecordedMessage
+from cellctl.record.trail import HEAD_RECORD, PRUNED_RECORD, key_id, signature_ok
+
+#: what replay reads for the chain besides the cycle topics
+TOPICS = CHAINED_TOPICS | {schemas.CYCLE}
+
+
+class FileTrail:
+    """One file's chain as read back: fed every message of `TOPICS` in file order."""
+
+    def __init__(self, path: Path, run: Mapping[str, str] | None) -> None:
+        self.path = path
+        self.previous = (run or {}).get("chain_previous")  #: None: a file without the chain
+        self.previous_file = (run or {}).get("chain_previous_file") or (
+            run or {}).get("previous_file", "")
+        self.resumed = (run or {}).get("chain_resumed", "")
+        self.links: list[Link] = []
+        self.heads: list[dict[str, str]] = []
+        self.pruned: list[dict[str, str]] = []  #: the retention entries recorded in it
+        self.unchained = 0  #: summaries without a chain field
+        self._digest = Digest()
+
+    def feed(self, msg: RecordedMessage) -> None:
+        if msg.topic != schemas.CYCLE:
+            self._digest.add(msg.topic, msg.log_time, msg.data)
+            return
+        try:
+            summary = loads(msg.data)
+        except ValueError:
+            summary = {}
+        link = read_link(summary if isinstance(summary, dict) else {}, self._digest)
+        if link is None:
+            self.unchained += 1
+        else:
+            self.links.append(link)
+
+    def finish(self, metadata: Sequence[tuple[str, dict[str, str]]]) -> None:
+        """Take the file's metadata records (read to its end): retention entries, heads."""
+        self.pruned = [data for name, data in metadata if name == PRUNED_RECORD]
+        # written at the file's open, before any cycle
+        self.links[:0] = [read_pruned(data) for data in self.pruned]
+        self.heads = [data for name, data in metadata if name == HEAD_RECORD]
+
+    @property
+    def last(self) -> str | None:
+        return self.links[-1].hash if self.links else self.previous
+
+
+@dataclass
+class ChainReport:
+    """The chain's verdict: per file and cycle, and what fails the audit."""
+
+    files: dict[str, str] = field(default_factory=dict)  #: file name -> verdict line
+    cycles: dict[str, str] = field(default_factory=dict)  #: cycle id -> break (broken only)
+    problems: list[str] = field(default_factory=list)  #: each fails the audit
+    notes: list[str] = field(default_factory=list)
+    links: int = 0
+    signature: str = "signature not checked (no --public-key)"
+
+    @property
+    def ok(self) -> bool:
+        return not self.problems
+
+    def summary(self) -> str:
+        state = "OK" if self.ok else f"BROKEN ({len(self.problems)})"
+        return f"chain: {state}, {self.links} links in {len(self.files)} files; {self.signature}"
+
+
+def judge(trails: Sequence[FileTrail], public_key: Ed25519PublicKey | None) -> ChainReport:
+    """Order `trails` by the chain and judge links, files and signatures."""
+    report = ChainReport()
+    chained = [t for t in trails if t.previous is not None]
+    for t in trails:
+        if t.previous is None:
+            report.files[t.path.name] = "no chain (recorded before the hash chain)"
+    if not chained:
+        return report
+    if public_key is not None:
+        report.signature = f"signatures checked with key {key_id(public_key)}"
+    pruned_ends = {entry.get("last", "") for t in chained for entry in t.pruned} - {""}
+    by_previous: dict[str, list[FileTrail]] = {}
+    for t in sorted(chained, key=lambda t: (bool(t.links), t.path.name)):  # empty ones first
+        by_previous.setdefault(t.previous or "", []).append(t)
+    for previous, group in by_previous.items():
+        if sum(1 for t in group if t.links) > 1:
+            report.problems.append(f"chain: {', '.join(t.path.name for t in group)} all continue "
+                                   f"from link {previous[:12]}: a fork (a file copied or edited)")
+    for t in _chain_order(chained, by_previous):
+        _judge_file(t, report, public_key, start_ok=_start_ok(t, chained, pruned_ends))
+    report.links = sum(len(t.links) for t in chained)
+    return report
+
+
+def _chain_order(chained: Sequence[FileTrail],
+                 by_previous: Mapping[str, list[FileTrail]]) -> list[FileTrail]:
+    """The files in chain order: from each start (a file no other file leads to, by name),
+    the files that continue from the last link so far; any left over (a loop), by name."""
+    ends = {t.last for t in chained if t.links}
+    starts = [t for t in chained if t.previous not in ends]
+    order: list[FileTrail] = []
+    seen: set[str] = set()
+    for start in sorted(starts, key=lambda t: t.path.name) + sorted(chained,
+                                                                    key=lambda t: t.path.name):
+        head = start.previous or ""
+        while head not in seen and head in by_previous:
+            seen.add(head)
+            group = by_previous[head]
+            order += [t for t in group if t not in order]
+            head = group[-1].last or ""
+    return order
+
+
+def _start_ok(t: FileTrail, chained: Sequence[FileTrail], pruned_ends: set[str]) -> str:
+    """Why the file's predecessor is accounted for ("" when it is not)."""
+    if t.previous == GENESIS:
+        return "the first file of the log directory"
+    if any(o is not t and o.last == t.previous for o in chained):
+        return "after the file before it"
+    if t.previous in pruned_ends:
+        return "after a file deleted by retention"
+    if t.previous_file and (t.path.parent / t.previous_file).exists():
+        return f"after {t.previous_file}, which was not read"
+    return ""
+
+
+def _judge_file(t: FileTrail, report: ChainReport, key: Ed25519PublicKey | None,
+                start_ok: str) -> None:
+    name = t.path.name
+    problems: list[str] = []
+    if not start_ok:
+        before = t.previous_file or "the file before it"
+        problems.append(f"{before} is missing: {name} continues from link "
+                        f"{(t.previous or '')[:12]}, which no file read holds and no "
+                        "retention entry accounts for")
+    breaks: list[Break] = check_links(t.links, t.previous or GENESIS)
+    for b in breaks:
+        problems.append(b.reason)
+        report.cycles[b.name] = b.reason
+    if t.unchained:
+        problems.append(f"{t.unchained} cycle summaries without their chain link")
+    problems += _heads(t, key, report)
+    report.files[name] = ("OK" if not problems else "BROKEN") + (
+        f" ({start_ok})" if start_ok else "") + (f"; resumed {t.resumed}" if t.resumed else "")
+    report.problems += [f"{name}: chain: {p}" for p in problems]
+
+
+def _heads(t: FileTrail, key: Ed25519PublicKey | None, report: ChainReport) -> list[str]:
+    """The signed heads: in the chain, and (with a key) signed by it."""
+    problems: list[str] = []
+    known = {t.previous, *(link.hash for link in t.links)}
+    signed = [h for h in t.heads if h.get("signature")]
+    for head in t.heads:
+        if head.get("head") not in known:
+            problems.append(f"a signed head ({head.get('head', '')[:12]}) is not a link of "
+                            "the file: links were removed or replaced")
+    if key is not None:
+        bad = [h for h in signed if not signature_ok(h, key)]
+        if bad:
+            problems.append(f"{len(bad)} of {len(signed)} head signatures do not verify with "
+                            f"key {key_id(key)}: forged, or another cell's key")
+        if not signed:
+            problems.append("unsigned: no head signature to check")
+    if signed and t.links:
+        tail = len(t.links) - 1 - max(
+            (i for i, link in enumerate(t.links) if link.hash == signed[-1].get("head")),
+            default=-1)
+        if tail:
+            report.notes.append(f"{t.path.name}: the last {tail} links are after the last "
+                                "signed head (the file ended before the next signature)")
+    elif not signed:
+        report.notes.append(f"{t.path.name}: unsigned (no head signature)")
+    return problems
