@@ -27,10 +27,11 @@ from cellctl.record.chain import (
     check_links,
     read_link,
     read_pruned,
+    read_tail,
 )
 from cellctl.record.payloads import loads
 from cellctl.record.reader import RecordedMessage
-from cellctl.record.trail import HEAD_RECORD, PRUNED_RECORD, key_id, signature_ok
+from cellctl.record.trail import HEAD_RECORD, PRUNED_RECORD, TAIL_RECORD, key_id, signature_ok
 
 #: what replay reads for the chain besides the cycle topics
 TOPICS = CHAINED_TOPICS | {schemas.CYCLE}
@@ -49,6 +50,8 @@ class FileTrail:
         self.heads: list[dict[str, str]] = []
         self.pruned: list[dict[str, str]] = []  #: the retention entries recorded in it
         self.unchained = 0  #: summaries without a chain field
+        #: messages after the last link, in a file that did not close (a crash): not chained
+        self.loose = 0
         self._digest = Digest()
 
     def feed(self, msg: RecordedMessage) -> None:
@@ -71,6 +74,11 @@ class FileTrail:
         # written at the file's open, before any cycle
         self.links[:0] = [read_pruned(data) for data in self.pruned]
         self.heads = [data for name, data in metadata if name == HEAD_RECORD]
+        tail = next((data for name, data in metadata if name == TAIL_RECORD), None)
+        if tail is not None:
+            self.links.append(read_tail(self.path.name, tail, self._digest))
+        elif self._digest.count and self.previous is not None:
+            self.loose = self._digest.count
 
     @property
     def last(self) -> str | None:
@@ -170,6 +178,9 @@ def _judge_file(t: FileTrail, report: ChainReport, key: Ed25519PublicKey | None,
     if t.unchained:
         problems.append(f"{t.unchained} cycle summaries without their chain link")
     problems += _heads(t, key, report)
+    if t.loose:
+        report.notes.append(f"{name}: its last {t.loose} messages follow the last link (the "
+                            "file did not close): the chain does not cover them")
     report.files[name] = ("OK" if not problems else "BROKEN") + (
         f" ({start_ok})" if start_ok else "") + (f"; resumed {t.resumed}" if t.resumed else "")
     report.problems += [f"{name}: chain: {p}" for p in problems]

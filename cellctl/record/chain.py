@@ -33,7 +33,7 @@ CHAIN_FIELD = "chain"
 _DOMAIN = b"cellctl.chain.v1\n"
 _HEADER = struct.Struct("<QQ")
 
-LinkKind = Literal["cycle", "pruned"]
+LinkKind = Literal["cycle", "pruned", "tail"]
 
 
 class ChainField(TypedDict):
@@ -99,6 +99,13 @@ def seal(summary: Mapping[str, Any], previous: str, digest: Digest) -> ChainFiel
             "hash": link_hash("cycle", previous, folded, canonical(summary))}
 
 
+def seal_tail(file: str, previous: str, digest: Digest) -> ChainField:
+    """The link that seals the messages after a file's last summary, at its close."""
+    folded, count = digest.take()
+    return {"previous": previous, "digest": folded, "messages": count,
+            "hash": link_hash("tail", previous, folded, canonical({"file": file}))}
+
+
 def pruned_link(previous: str, entry: PrunedFile) -> str:
     """The link hash of a retention deletion after `previous`."""
     return link_hash("pruned", previous, GENESIS, canonical(entry))
@@ -144,6 +151,19 @@ def read_pruned(entry: Mapping[str, str]) -> Link:
     return Link("pruned", pruned["file"], previous, entry.get("hash", ""), recomputed, True)
 
 
+def read_tail(file: str, record: Mapping[str, str], digest: Digest) -> Link:
+    """A file's tail link as read back (its metadata record), `digest` the refold of the
+    messages after its last summary."""
+    folded, _count = digest.take()
+    previous = record.get("previous", "")
+    try:
+        recomputed = link_hash("tail", previous, folded, canonical({"file": file}))
+    except ValueError:
+        recomputed = ""
+    return Link("tail", f"the end of {file}", previous, record.get("hash", ""), recomputed,
+                folded == record.get("digest"))
+
+
 @dataclass(frozen=True, slots=True)
 class Break:
     """Where a sequence of links stops being one chain, and how."""
@@ -164,16 +184,16 @@ def check_links(links: Iterable[Link], start: str) -> list[Break]:
     breaks: list[Break] = []
     expected = start
     for i, link in enumerate(seq):
-        what = "cycle" if link.kind == "cycle" else "retention entry for"
+        what = {"cycle": "cycle ", "pruned": "retention entry for ", "tail": ""}[link.kind]
+        reasons = []
+        if link.previous != expected:
+            reasons.append("out of order: it follows a link recorded elsewhere"
+                           if link.previous in recorded
+                           else "the link before it is missing (a cycle deleted)")
         if link.recomputed != link.hash:
-            reason = ("its messages were changed (the digest differs)" if not link.digest_ok
-                      else "its summary was changed (the link hash differs)")
-            breaks.append(Break(i, link.name, f"{what} {link.name}: {reason}"))
-        elif link.previous != expected:
-            if link.previous in recorded:
-                reason = "out of order: it follows a link recorded elsewhere"
-            else:
-                reason = "the link before it is missing (a cycle deleted)"
-            breaks.append(Break(i, link.name, f"{what} {link.name}: {reason}"))
+            reasons.append("its messages were changed (the digest differs)" if not link.digest_ok
+                           else "its summary was changed (the link hash differs)")
+        if reasons:
+            breaks.append(Break(i, link.name, f"{what}{link.name}: {'; '.join(reasons)}"))
         expected = link.hash
     return breaks

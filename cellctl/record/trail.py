@@ -43,6 +43,7 @@ from cellctl.record.chain import (
     PrunedFile,
     pruned_link,
     seal,
+    seal_tail,
 )
 from cellctl.record.payloads import encode, loads
 
@@ -50,6 +51,7 @@ log = structlog.get_logger()
 
 HEAD_RECORD = "cellctl.chain.head"
 PRUNED_RECORD = "cellctl.chain.pruned"
+TAIL_RECORD = "cellctl.chain.tail"
 KEY_FILE = "recording_key.pem"
 PUBLIC_KEY_FILE = "recording_key.pub.pem"
 #: the most of a file's end `last_head` reads (a head is written at least every
@@ -250,6 +252,16 @@ class Trail:
         previous, self.head = self.head, pruned_link(self.head, entry)
         self._links += 1
         return {**{k: str(v) for k, v in entry.items()}, "previous": previous, "hash": self.head}
+
+    def tail_record(self, file: str) -> dict[str, str] | None:
+        """At a file's close: the link sealing what came after its last summary (None when
+        nothing did), so that the next file continues from there."""
+        if not self._digest.count:
+            return None
+        tail = seal_tail(file, self.head, self._digest)
+        self.head = tail["hash"]
+        self._links += 1
+        return {k: str(v) for k, v in tail.items()}
 
     @property
     def unsigned(self) -> bool:

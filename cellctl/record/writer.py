@@ -60,6 +60,7 @@ from cellctl.record.chain import PrunedFile
 from cellctl.record.trail import (
     HEAD_RECORD,
     PRUNED_RECORD,
+    TAIL_RECORD,
     Trail,
     describe_pruned,
     load_or_create_key,
@@ -184,6 +185,9 @@ class _File:
     def close(self) -> None:
         try:
             self.writer.flush()
+            tail = self.trail.tail_record(self.path.name)
+            if tail is not None:
+                self.writer.add_metadata(TAIL_RECORD, tail)
             self._write_head(sign=True)
             self.writer.finish()
             self.stream.flush()
