@@ -5,6 +5,8 @@ the topics, the files and the guarantees.
 """
 
 from cellctl.record.metadata import RunMetadata
+from cellctl.record.trail import KEY_FILE as RECORDING_KEY_FILE
 from cellctl.record.writer import Recorder, RecorderHealth, RecorderState, RecorderStats
 
-__all__ = ["Recorder", "RecorderHealth", "RecorderState", "RecorderStats", "RunMetadata"]
+__all__ = ["RECORDING_KEY_FILE", "Recorder", "RecorderHealth", "RecorderState", "RecorderStats",
+           "RunMetadata"]

@@ -87,11 +87,12 @@ def load_or_create_key(path: Path) -> Ed25519PrivateKey:
         log.info("recording_key_created", path=str(path))
         return key
     try:
-        key = serialization.load_pem_private_key(raw, password=None)
+        loaded = serialization.load_pem_private_key(raw, password=None)
     except (ValueError, TypeError) as err:
         raise ValueError(f"{path}: not a PEM private key: {err}") from None
-    if not isinstance(key, Ed25519PrivateKey):
+    if not isinstance(loaded, Ed25519PrivateKey):
         raise ValueError(f"{path}: not an Ed25519 key")
+    key = loaded
     public = path.with_name(PUBLIC_KEY_FILE)
     if not public.exists():
         write_public_key(key, public)

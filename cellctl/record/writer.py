@@ -37,6 +37,7 @@ from mcap.writer import CompressionType, Writer
 
 from cellctl import __version__
 from cellctl.record import foxglove, payloads, schemas
+from cellctl.record.chain import PrunedFile
 from cellctl.record.metadata import RunMetadata
 from cellctl.record.payloads import (
     CalibrationEvent,
@@ -56,7 +57,6 @@ from cellctl.record.payloads import (
     oat_dict,
 )
 from cellctl.record.rotation import Retention, Rotation, file_name, prune, recording_files
-from cellctl.record.chain import PrunedFile
 from cellctl.record.trail import (
     HEAD_RECORD,
     PRUNED_RECORD,

@@ -40,7 +40,7 @@ from cellctl.io.plc_modbus import (
     StatusBlock,
 )
 from cellctl.io.robot import Motion, RobotClient, RobotLost
-from cellctl.record import Recorder, RecorderState, RunMetadata
+from cellctl.record import RECORDING_KEY_FILE, Recorder, RecorderState, RunMetadata
 from cellctl.runtime.activities import Activities, MotionGate
 from cellctl.runtime.journal import SEQUENCE_FILE, CycleJournal, IdSequence
 from cellctl.runtime.supervisor import Supervisor
@@ -167,7 +167,7 @@ class CellRuntime:
                 calibration=None if calibration is None else calibration.to_dict()),
             split_bytes=rec.split_bytes, split_seconds=rec.split_hours * 3600.0,
             retention_files=rec.keep_files, retention_bytes=rec.keep_bytes,
-            reserve_bytes=rec.reserve_bytes)
+            reserve_bytes=rec.reserve_bytes, signing_key=state_dir / RECORDING_KEY_FILE)
         self.journal = CycleJournal(self.recorder, IdSequence(state_dir / SEQUENCE_FILE))
         self.machine = CellMachine(recipes=frozenset(cfg.recipes),
                                    calibrated=calibration is not None, safety=self.plc.safety,
