@@ -8,7 +8,11 @@
 3. replay of N recorded cycles (default 10,000; 2 % markers invalid, 1 % out of limits,
    1 % e-stopped): cycles verified per second, median of 3 runs (target >= 2,000/s),
    beside a bare read of the same file with mcap's own reader (the ratio), and the
-   --full path on a sample.
+   --full path on a sample;
+4. the hash chain and the head signature on the writer thread: us per cycle for the
+   chain alone (every message of a recorded cycle folded, its summary sealed, the head
+   record built) and with one Ed25519 signature a cycle (a real cell's cycles are longer
+   than the recorder's one signature a second), target < 50 us a cycle.
 """
 
 from __future__ import annotations
@@ -28,7 +32,9 @@ import numpy as np
 from mcap.reader import make_reader
 
 from cellctl.audit.replay import replay
-from cellctl.record import Recorder, RunMetadata
+from cellctl.record import Recorder, RunMetadata, schemas
+from cellctl.record.reader import RecordingReader
+from cellctl.record.trail import Trail, load_or_create_key
 
 # the synthetic cell is a test fixture (tests/synthetic.py), not part of the package
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
@@ -158,6 +164,32 @@ def bare_read(path: Path) -> tuple[float, int]:
     return time.perf_counter() - t0, n
 
 
+def chain_cost(path: Path, key_path: Path, rounds: int = 2000) -> tuple[float, float, int]:
+    """(us per cycle for the chain, the same with a signature, messages a cycle): the writer
+    thread's chain work on the messages of one recorded cycle, `rounds` times."""
+    cycle: list[tuple[str, int, bytes]] = []
+    summaries = 0
+    for msg in RecordingReader(path):
+        cycle.append((msg.topic, msg.log_time, msg.data))
+        if msg.topic == schemas.CYCLE:
+            summaries += 1
+            if summaries == 2:  # the second production cycle: the first follows the calibration
+                break
+            cycle.clear()
+    key = load_or_create_key(key_path)
+    figures = []
+    for sign in (False, True):
+        trail = Trail(key)
+        trail.open_file()
+        t0 = time.perf_counter()
+        for n in range(rounds):
+            for topic, t_ns, data in cycle:
+                trail.chain(topic, t_ns, data)
+            trail.head_record(path.name, n * 10_000, sign=sign)
+        figures.append((time.perf_counter() - t0) / rounds * 1e6)
+    return figures[0], figures[1], len(cycle)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--cycles", type=int, default=10_000)
@@ -195,6 +227,9 @@ def main() -> None:
         full = replay([small], full=True)
         dt = time.perf_counter() - t0
         print(f"replay --full: {len(full.rows) / dt:.0f} cycles/s on {len(full.rows)} cycles")
+        chain_us, signed_us, messages = chain_cost(small, root / "key.pem")
+        print(f"hash chain on the writer: {chain_us:.1f} us a cycle ({messages} messages), "
+              f"{signed_us:.1f} us with one head signature a cycle (target < 50 us)")
 
 
 if __name__ == "__main__":

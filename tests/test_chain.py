@@ -182,11 +182,12 @@ def test_a_summary_edited_is_detected(logs: tuple[Path, Path], tmp_path: Path) -
     first, _second = copy_dir(logs[0], tmp_path / "logs")
 
     def edit(msgs: list[Msg]) -> list[Msg]:
-        _lo, hi = spans(msgs, "c000002")
-        topic, t, seq, data = msgs[hi - 1]
+        i = next(i for i, m in enumerate(msgs)
+                 if m[0] == schemas.CYCLE and cycle_of(m) == "c000002")
+        topic, t, seq, data = msgs[i]
         summary = loads(data)
-        summary["duration_s"] = 1.0
-        msgs[hi - 1] = (topic, t, seq, encode(summary))
+        summary["duration_s"] = 123.456  # a field it lacked, so written after the chain field
+        msgs[i] = (topic, t, seq, encode(summary))
         return msgs
     rewrite(first, edit)
     result = replay(recording_files(tmp_path / "logs"))
@@ -243,7 +244,7 @@ def test_a_forged_signature_or_another_key_is_refused(logs: tuple[Path, Path],
     # a forger edits a cycle and recomputes the whole chain, but signs with their own key
     first, _second = copy_dir(log_dir, tmp_path / "logs")
     forger = Ed25519PrivateKey.generate()
-    heads: dict[str, str] = {}
+    heads: dict[str, str] = {}  # "last": the forged chain's last link
 
     def edit(msgs: list[Msg]) -> list[Msg]:
         previous, digest = chain.GENESIS, chain.Digest()
@@ -254,11 +255,10 @@ def test_a_forged_signature_or_another_key_is_refused(logs: tuple[Path, Path],
             if topic in chain.CHAINED_TOPICS:
                 digest.add(topic, t, data)
             elif topic == schemas.CYCLE:
-                summary = loads(data)
-                summary["chain"] = chain.seal(summary, previous, digest)
-                heads[summary["chain"]["previous"]] = summary["chain"]["hash"]
-                previous = summary["chain"]["hash"]
-                data = encode(summary)
+                body = chain.split_chain(data)
+                link = chain.seal(body, previous, digest)
+                previous = link["hash"]
+                data = chain.with_chain(body, link)
             out.append((topic, t, seq, data))
         heads["last"] = previous
         return out

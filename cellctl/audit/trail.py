@@ -62,7 +62,7 @@ class FileTrail:
             summary = loads(msg.data)
         except ValueError:
             summary = {}
-        link = read_link(summary if isinstance(summary, dict) else {}, self._digest)
+        link = read_link(msg.data, summary if isinstance(summary, dict) else {}, self._digest)
         if link is None:
             self.unchained += 1
         else:

@@ -3,7 +3,8 @@
 Every message on a chained topic is folded, in write order, into a running SHA-256
 digest; a cycle summary seals it: the summary carries `chain` {previous, digest,
 messages, hash}, where `hash` = SHA-256 over a domain tag, the previous link's hash,
-the digest and the summary's own fields (canonical JSON). A retention deletion is a
+the digest and the summary's own JSON as encoded (the bytes before the `chain` field,
+which is written last: `with_chain`, `split_chain`). A retention deletion is a
 link too (`pruned_link`), so the signed head covers it. The chain runs across files
 and runs: each file's metadata names the link it continues from. `check_links`
 verifies a sequence of links as read back; the audit (cellctl.audit.trail) orders
@@ -31,7 +32,6 @@ CHAINED_TOPICS = frozenset({schemas.TRANSITION, schemas.PLC_IN, schemas.PLC_OUT,
                             schemas.ROBOT_MOTION, schemas.FAULT, schemas.RECIPES})
 CHAIN_FIELD = "chain"
 _DOMAIN = b"cellctl.chain.v1\n"
-_HEADER = struct.Struct("<QQ")
 
 LinkKind = Literal["cycle", "pruned", "tail"]
 
@@ -55,32 +55,61 @@ class PrunedFile(TypedDict):
 
 
 class Digest:
-    """The running fold of the messages since the last seal (cheap: one hash update each)."""
+    """The fold of the messages since the last seal: SHA-256 over, per message, its topic
+    (UTF-8), its log time and length (two little-endian u64) and its bytes. The parts are
+    kept and hashed in one go at `take` (a few us a cycle, where a hash update per part
+    costs a Python call each)."""
 
-    __slots__ = ("_h", "count")
+    __slots__ = ("_parts",)
 
     def __init__(self) -> None:
-        self._h = hashlib.sha256()
-        self.count = 0
+        self._parts: list[bytes] = []
 
     def add(self, topic: str, log_time: int, data: bytes) -> None:
-        h = self._h
-        h.update(topic.encode())
-        h.update(_HEADER.pack(log_time, len(data)))
-        h.update(data)
-        self.count += 1
+        self._parts += (_TOPIC_BYTES.get(topic) or topic.encode(),
+                        _pack(log_time, len(data)), data)
+
+    @property
+    def count(self) -> int:
+        return len(self._parts) // 3
 
     def take(self) -> tuple[str, int]:
         """The digest and count so far; starts over."""
-        found = self._h.hexdigest(), self.count
-        self._h, self.count = hashlib.sha256(), 0
+        found = hashlib.sha256(b"".join(self._parts)).hexdigest(), self.count
+        self._parts = []
         return found
 
 
+_TOPIC_BYTES = {topic: topic.encode() for topic in CHAINED_TOPICS}
+_pack = struct.Struct("<QQ").pack
+
+
 def canonical(fields: Mapping[str, Any]) -> bytes:
-    """The JSON hashed for a link's own fields: sorted keys, the `chain` field left out."""
-    return orjson.dumps({k: v for k, v in fields.items() if k != CHAIN_FIELD},
-                        option=orjson.OPT_SORT_KEYS)
+    """The JSON hashed for a retention or tail link's fields: sorted keys."""
+    return orjson.dumps(fields, option=orjson.OPT_SORT_KEYS)
+
+
+_CHAIN_KEY = b',"' + CHAIN_FIELD.encode() + b'":'
+
+
+def with_chain(body: bytes, chain: ChainField) -> bytes:
+    """A summary's JSON `body` (an object with fields) with its chain field added last."""
+    return body[:-1] + _CHAIN_KEY + orjson.dumps(chain) + b"}"
+
+
+def split_chain(data: bytes) -> bytes:
+    """The bytes a summary's link hashes: its JSON as recorded with the chain field cut off,
+    when that field is last, exactly as `with_chain` wrote it; else all of `data` (which
+    then cannot match: a field added after the chain is an edit too)."""
+    at = data.rfind(_CHAIN_KEY)
+    if at < 0:
+        return data
+    body = data[:at] + b"}"
+    try:
+        chain = orjson.loads(data[at + len(_CHAIN_KEY):-1])
+    except orjson.JSONDecodeError:
+        return data
+    return body if with_chain(body, chain) == data else data
 
 
 def link_hash(kind: LinkKind, previous: str, digest: str, body: bytes) -> str:
@@ -92,11 +121,11 @@ def link_hash(kind: LinkKind, previous: str, digest: str, body: bytes) -> str:
     return h.hexdigest()
 
 
-def seal(summary: Mapping[str, Any], previous: str, digest: Digest) -> ChainField:
-    """The chain field of `summary` (as it will be read back from JSON) after `previous`."""
+def seal(body: bytes, previous: str, digest: Digest) -> ChainField:
+    """The chain field of the summary encoded as `body` after the link `previous`."""
     folded, count = digest.take()
     return {"previous": previous, "digest": folded, "messages": count,
-            "hash": link_hash("cycle", previous, folded, canonical(summary))}
+            "hash": link_hash("cycle", previous, folded, body)}
 
 
 def seal_tail(file: str, previous: str, digest: Digest) -> ChainField:
@@ -123,16 +152,17 @@ class Link:
     digest_ok: bool  #: the refolded messages give the recorded digest
 
 
-def read_link(summary: Mapping[str, Any], digest: Digest) -> Link | None:
-    """A summary's link as read back, with `digest` the refold of the messages before it
-    (taken, so it starts over); None when the summary has no chain field (older files)."""
+def read_link(data: bytes, summary: Mapping[str, Any], digest: Digest) -> Link | None:
+    """A summary's link as read back (`data` as recorded, `summary` its JSON), with `digest`
+    the refold of the messages before it (taken: it starts over); None when the summary
+    has no chain field (older files)."""
     folded, _count = digest.take()
     chain = summary.get(CHAIN_FIELD)
     if not isinstance(chain, dict):
         return None
     previous, recorded = str(chain.get("previous", "")), str(chain.get("hash", ""))
     try:
-        recomputed = link_hash("cycle", previous, folded, canonical(summary))
+        recomputed = link_hash("cycle", previous, folded, split_chain(data))
     except ValueError:  # not hex: an edit
         recomputed = ""
     return Link("cycle", str(summary.get("cycle_id", "")), previous, recorded, recomputed,

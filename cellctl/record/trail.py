@@ -22,7 +22,6 @@ import time
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import orjson
 import structlog
@@ -35,7 +34,6 @@ from mcap.records import Metadata
 
 from cellctl.record import schemas
 from cellctl.record.chain import (
-    CHAIN_FIELD,
     CHAINED_TOPICS,
     GENESIS,
     ChainField,
@@ -44,8 +42,8 @@ from cellctl.record.chain import (
     pruned_link,
     seal,
     seal_tail,
+    with_chain,
 )
-from cellctl.record.payloads import encode, loads
 
 log = structlog.get_logger()
 
@@ -235,15 +233,13 @@ class Trail:
         """A message about to be added to the file, as it is to be written: folded into the
         chain, or, a cycle summary, sealing it (its `chain` field added)."""
         if topic == schemas.CYCLE:
-            summary = loads(data)
-            summary[CHAIN_FIELD] = self.seal(summary)
-            return encode(summary)
+            return with_chain(data, self.seal(data))
         if topic in CHAINED_TOPICS:
             self._digest.add(topic, t_ns, data)
         return data
 
-    def seal(self, summary: Mapping[str, Any]) -> ChainField:
-        chain = seal(summary, self.head, self._digest)
+    def seal(self, body: bytes) -> ChainField:
+        chain = seal(body, self.head, self._digest)
         self.head = chain["hash"]
         self._links += 1
         return chain
