@@ -178,6 +178,9 @@ class _File:
         if head is not None:
             self.writer.add_metadata(HEAD_RECORD, head)
             self.stream.flush()
+            if head["signature"]:  # at most once a second: the journal's copy of the head
+                log.info("recording_chain_signed", file=head["file"], head=head["head"],
+                         links=head["links"])
 
     def size(self) -> int:
         return self.stream.tell()
