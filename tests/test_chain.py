@@ -125,7 +125,7 @@ def test_an_intact_log_dir_audits_ok_with_its_signatures_checked(logs: tuple[Pat
     first, second = recording_files(log_dir)
     assert "first file of the log directory" in result.chain.files[first.name]
     # the second run read the first's tail and said so in its metadata
-    assert f"resumed from the last head of {first.name}" in result.chain.files[second.name]
+    assert result.chain.files[second.name].endswith(f"resumed from the last head of {first.name}")
     unsigned = replay(recording_files(log_dir))
     assert unsigned.ok and "signature not checked" in unsigned.chain.signature
 
@@ -323,7 +323,8 @@ def test_after_kill_9_the_next_start_continues_the_chain_and_says_so(tmp_path: P
     result = replay(recording_files(log_dir), public_key=load_public_key(
         tmp_path / PUBLIC_KEY_FILE))
     assert result.ok, chain_text(result)
-    assert f"resumed from the last head of {killed.name}" in result.chain.files[restarted.name]
+    assert (f"resumed from the last head of {killed.name} (it did not close: a crash or power "
+            "cut)") in result.chain.files[restarted.name]
     assert result.chain.links == 3  # two cycles before the kill, one after
 
 

@@ -44,6 +44,7 @@ from cellctl.record.chain import (
     seal_tail,
     with_chain,
 )
+from cellctl.record.reader import MAGIC
 
 log = structlog.get_logger()
 
@@ -143,6 +144,7 @@ class Tail:
 
     file: str
     head: dict[str, str] | None
+    closed: bool = False  #: the file ends with MCAP's closing magic: the recorder finished it
 
 
 def last_head(path: Path) -> Tail:
@@ -154,9 +156,10 @@ def last_head(path: Path) -> Tail:
             while True:
                 start = max(0, size - span)
                 stream.seek(start)
-                found = _find_head(stream.read(size - start))
+                buf = stream.read(size - start)
+                found = _find_head(buf)
                 if found is not None or start == 0 or span >= TAIL_BYTES:
-                    return Tail(path.name, found)
+                    return Tail(path.name, found, buf.endswith(MAGIC))
                 span *= 8
     except OSError as err:
         log.warning("recording_tail_unreadable", path=str(path), error=str(err))
@@ -216,7 +219,8 @@ class Trail:
             log.warning("recording_chain_restarts", newest=str(newest))
             return
         self.head = tail.head["head"]
-        self.resumed = {"chain_resumed": f"from the last head of {newest.name}",
+        how = "" if tail.closed else " (it did not close: a crash or power cut)"
+        self.resumed = {"chain_resumed": f"from the last head of {newest.name}{how}",
                         "chain_previous_file": newest.name}
         log.info("recording_chain_resumed", newest=str(newest), head=self.head)
 
