@@ -14,6 +14,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
 import pytest
 from cryptography.hazmat.primitives import serialization
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
@@ -31,7 +32,6 @@ from cellctl.record.trail import (
     HEAD_RECORD,
     KEY_FILE,
     PUBLIC_KEY_FILE,
-    TAIL_BYTES,
     last_head,
     load_public_key,
     signed_bytes,
@@ -255,7 +255,7 @@ def test_a_forged_signature_or_another_key_is_refused(logs: tuple[Path, Path],
             if topic in chain.CHAINED_TOPICS:
                 digest.add(topic, t, data)
             elif topic == schemas.CYCLE:
-                body = chain.split_chain(data)
+                body, _old = chain.split_chain(data)
                 link = chain.seal(body, previous, digest)
                 previous = link["hash"]
                 data = chain.with_chain(body, link)
@@ -328,10 +328,26 @@ def test_after_kill_9_the_next_start_continues_the_chain_and_says_so(tmp_path: P
     assert result.chain.links == 3  # two cycles before the kill, one after
 
 
-def test_the_tail_read_is_bounded(logs: tuple[Path, Path]) -> None:
-    first, _second = recording_files(logs[0])
-    assert last_head(first).head is not None
-    assert TAIL_BYTES <= 4 * 1024 * 1024
+def test_a_long_stretch_without_cycles_keeps_a_head_near_the_end(tmp_path: Path) -> None:
+    """A restart reads at most TAIL_BYTES of the newest file: heads are rewritten at least
+    every MB even when no cycle ends (an idle cell streaming frames), so one is in reach."""
+    config = example_config()
+    metadata = RunMetadata.for_run(config.config_text, config.recipes_json())
+    markers = np.random.default_rng(1).normal(0, 500, (20, 3))  # barely compressible
+    with Recorder(tmp_path, metadata, flush_seconds=0.2, chunk_bytes=64 * 1024) as recorder:
+        assert recorder.path is not None
+        for n in range(16_000):  # ~3 MB of frames, no cycle
+            recorder.mocap_frame(None, "measure", n, n / 200, n / 200, markers + n / 7)
+            if n % 500 == 0:
+                recorder.drain()
+        recorder.drain()
+        time.sleep(0.5)  # a flush tick
+        size = recorder.path.stat().st_size
+        data = recorder.path.read_bytes()
+        assert size > 2 * 1024 * 1024
+        assert size - data.rfind(HEAD_RECORD.encode()) < 1024 * 1024 + 256 * 1024
+        tail = last_head(recorder.path)
+        assert tail.head is not None and not tail.closed
 
 
 def test_replay_exits_1_on_a_break_and_names_the_key(logs: tuple[Path, Path], tmp_path: Path,

@@ -28,7 +28,7 @@ from cellctl.audit.verify import FAILING, Check, Verdict, Verifier
 from cellctl.record.payloads import FaultInfo
 from cellctl.record.reader import ReadReport, RecordingReader
 from cellctl.record.rotation import FILE_SUFFIX, recording_files
-from cellctl.record.schemas import RUN_METADATA
+from cellctl.record.schemas import CYCLE, RUN_METADATA
 
 _BATCH = 512
 _RESULT_WIDTH = 60
@@ -192,6 +192,7 @@ def replay(paths: Sequence[Path | str], filters: Filters | None = None, *, full:
             verify_pending()
 
     feed = assembler.feed
+    chained = chain_audit.CHAINED_TOPICS
     for index, path in enumerate(map(Path, paths)):
         reader = RecordingReader(path, topics=TOPICS | chain_audit.TOPICS)
         started = False
@@ -201,9 +202,12 @@ def replay(paths: Sequence[Path | str], filters: Filters | None = None, *, full:
                 assembler.start_file(_context(path, reader, problems))
                 trail = chain_audit.FileTrail(path, _run_record(reader))
                 started = True
+            fold = trail.fold
             for msg in batch:
-                if msg.topic in chain_audit.TOPICS:
-                    trail.feed(msg)
+                if msg.topic in chained:
+                    fold(msg.topic, msg.log_time, msg.data)
+                elif msg.topic == CYCLE:
+                    trail.seal(msg)
                 if msg.topic not in TOPICS:
                     continue
                 try:

@@ -29,7 +29,6 @@ from cellctl.record.chain import (
     read_pruned,
     read_tail,
 )
-from cellctl.record.payloads import loads
 from cellctl.record.reader import RecordedMessage
 from cellctl.record.trail import HEAD_RECORD, PRUNED_RECORD, TAIL_RECORD, key_id, signature_ok
 
@@ -38,7 +37,8 @@ TOPICS = CHAINED_TOPICS | {schemas.CYCLE}
 
 
 class FileTrail:
-    """One file's chain as read back: fed every message of `TOPICS` in file order."""
+    """One file's chain as read back: every message of `TOPICS` in file order, to `fold`
+    (a chained topic's) or `seal` (a summary)."""
 
     def __init__(self, path: Path, run: Mapping[str, str] | None) -> None:
         self.path = path
@@ -54,15 +54,13 @@ class FileTrail:
         self.loose = 0
         self._digest = Digest()
 
-    def feed(self, msg: RecordedMessage) -> None:
-        if msg.topic != schemas.CYCLE:
-            self._digest.add(msg.topic, msg.log_time, msg.data)
-            return
-        try:
-            summary = loads(msg.data)
-        except ValueError:
-            summary = {}
-        link = read_link(msg.data, summary if isinstance(summary, dict) else {}, self._digest)
+    def fold(self, topic: str, log_time: int, data: bytes) -> None:
+        """A message on a chained topic (CHAINED_TOPICS), in file order."""
+        self._digest.add(topic, log_time, data)
+
+    def seal(self, msg: RecordedMessage) -> None:
+        """A cycle summary: the link it seals."""
+        link = read_link(msg.data, self._digest)
         if link is None:
             self.unchained += 1
         else:

@@ -97,19 +97,27 @@ def with_chain(body: bytes, chain: ChainField) -> bytes:
     return body[:-1] + _CHAIN_KEY + orjson.dumps(chain) + b"}"
 
 
-def split_chain(data: bytes) -> bytes:
-    """The bytes a summary's link hashes: its JSON as recorded with the chain field cut off,
-    when that field is last, exactly as `with_chain` wrote it; else all of `data` (which
-    then cannot match: a field added after the chain is an edit too)."""
+def split_chain(data: bytes) -> tuple[bytes, Any]:
+    """(the bytes a summary's link hashes, its chain field or None). The bytes are its JSON
+    as recorded with the chain field cut off, when that field is last exactly as
+    `with_chain` wrote it; else all of `data` (which then cannot match: a field added
+    after the chain is an edit too). Only the chain field is parsed (replay reads every
+    summary)."""
     at = data.rfind(_CHAIN_KEY)
     if at < 0:
-        return data
+        return data, None
     body = data[:at] + b"}"
     try:
         chain = orjson.loads(data[at + len(_CHAIN_KEY):-1])
-    except orjson.JSONDecodeError:
-        return data
-    return body if with_chain(body, chain) == data else data
+    except orjson.JSONDecodeError:  # not last: an edit; the field, from the whole JSON
+        try:
+            whole = orjson.loads(data)
+        except orjson.JSONDecodeError:
+            return data, None
+        return data, whole.get(CHAIN_FIELD) if type(whole) is dict else None
+    if type(chain) is not dict or with_chain(body, chain) != data:  # type: ignore[arg-type]
+        return data, chain
+    return body, chain
 
 
 def link_hash(kind: LinkKind, previous: str, digest: str, body: bytes) -> str:
@@ -145,28 +153,40 @@ class Link:
     """A link as read back: what was recorded and what the reader recomputed."""
 
     kind: LinkKind
-    name: str  #: the cycle id, or the pruned file's name
+    #: the pruned file's or the tail's name; a summary's JSON (its cycle id, parsed only
+    #: when a break names it: `name`)
+    source: str | bytes
     previous: str  #: as recorded
     hash: str  #: as recorded
     recomputed: str  #: the hash from the recorded previous, the refolded digest and the body
     digest_ok: bool  #: the refolded messages give the recorded digest
 
+    @property
+    def name(self) -> str:
+        """The cycle id, or the pruned file's name."""
+        if isinstance(self.source, str):
+            return self.source
+        try:
+            found = orjson.loads(self.source)
+        except orjson.JSONDecodeError:
+            return "?"
+        return str(found.get("cycle_id", "?")) if isinstance(found, dict) else "?"
 
-def read_link(data: bytes, summary: Mapping[str, Any], digest: Digest) -> Link | None:
-    """A summary's link as read back (`data` as recorded, `summary` its JSON), with `digest`
-    the refold of the messages before it (taken: it starts over); None when the summary
-    has no chain field (older files)."""
+
+def read_link(data: bytes, digest: Digest) -> Link | None:
+    """A summary's link as read back (`data` as recorded), with `digest` the refold of the
+    messages before it (taken: it starts over); None when the summary has no chain field
+    (older files)."""
     folded, _count = digest.take()
-    chain = summary.get(CHAIN_FIELD)
-    if not isinstance(chain, dict):
+    body, chain = split_chain(data)
+    if type(chain) is not dict:
         return None
     previous, recorded = str(chain.get("previous", "")), str(chain.get("hash", ""))
     try:
-        recomputed = link_hash("cycle", previous, folded, split_chain(data))
+        recomputed = link_hash("cycle", previous, folded, body)
     except ValueError:  # not hex: an edit
         recomputed = ""
-    return Link("cycle", str(summary.get("cycle_id", "")), previous, recorded, recomputed,
-                folded == chain.get("digest"))
+    return Link("cycle", data, previous, recorded, recomputed, folded == chain.get("digest"))
 
 
 def read_pruned(entry: Mapping[str, str]) -> Link:
