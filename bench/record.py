@@ -18,6 +18,7 @@
 from __future__ import annotations
 
 import argparse
+import hashlib
 import statistics
 import sys
 import tempfile
@@ -164,9 +165,11 @@ def bare_read(path: Path) -> tuple[float, int]:
     return time.perf_counter() - t0, n
 
 
-def chain_cost(path: Path, key_path: Path, rounds: int = 2000) -> tuple[float, float, int]:
-    """(us per cycle for the chain, the same with a signature, messages a cycle): the writer
-    thread's chain work on the messages of one recorded cycle, `rounds` times."""
+def chain_cost(path: Path, key_path: Path,
+               rounds: int = 2000) -> tuple[float, float, float, int]:
+    """(us per cycle for the chain, the same with a signature, SHA-256 alone over the
+    cycle's bytes, messages a cycle): the writer thread's chain work on the messages of
+    one recorded cycle, `rounds` times; the bare hash is the floor on this machine."""
     cycle: list[tuple[str, int, bytes]] = []
     summaries = 0
     for msg in RecordingReader(path):
@@ -187,7 +190,11 @@ def chain_cost(path: Path, key_path: Path, rounds: int = 2000) -> tuple[float, f
                 trail.chain(topic, t_ns, data)
             trail.head_record(path.name, n * 10_000, sign=sign)
         figures.append((time.perf_counter() - t0) / rounds * 1e6)
-    return figures[0], figures[1], len(cycle)
+    everything = b"".join(data for _topic, _t, data in cycle)
+    t0 = time.perf_counter()
+    for _ in range(rounds):
+        hashlib.sha256(everything).digest()
+    return figures[0], figures[1], (time.perf_counter() - t0) / rounds * 1e6, len(cycle)
 
 
 def main() -> None:
@@ -227,9 +234,10 @@ def main() -> None:
         full = replay([small], full=True)
         dt = time.perf_counter() - t0
         print(f"replay --full: {len(full.rows) / dt:.0f} cycles/s on {len(full.rows)} cycles")
-        chain_us, signed_us, messages = chain_cost(small, root / "key.pem")
-        print(f"hash chain on the writer: {chain_us:.1f} us a cycle ({messages} messages), "
-              f"{signed_us:.1f} us with one head signature a cycle (target < 50 us)")
+        chain_us, signed_us, sha_us, messages = chain_cost(small, root / "key.pem")
+        print(f"hash chain on the writer: {chain_us:.1f} us a cycle ({messages} messages; "
+              f"SHA-256 alone over their bytes {sha_us:.1f} us), {signed_us:.1f} us with one "
+              "head signature a cycle (target < 50 us)")
 
 
 if __name__ == "__main__":
