@@ -22,6 +22,9 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any
 
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
+
+from cellctl.audit import trail as chain_audit
 from cellctl.audit.cycles import TOPICS, Assembler, CycleRecord, FileContext
 from cellctl.audit.verify import FAILING, Check, Verdict, Verifier
 from cellctl.record import schemas
@@ -29,6 +32,7 @@ from cellctl.record.payloads import FaultInfo
 from cellctl.record.reader import ReadReport, RecordingReader
 from cellctl.record.recover import recovered_from
 from cellctl.record.rotation import FILE_SUFFIX, recording_files
+from cellctl.record.schemas import CYCLE, RUN_METADATA
 
 _BATCH = 512
 _RESULT_WIDTH = 60
@@ -70,6 +74,8 @@ class AuditRow:
     detail: str
     #: the damage record of the recovered copy it was read from ('' for an original file)
     recovered: str = ""
+    #: the hash chain's word on the cycle: "ok", a break, or "none" (a file without the chain)
+    chain: str = "ok"
 
     @property
     def time(self) -> str:
@@ -82,6 +88,7 @@ class AuditRow:
             "markers": self.markers, "rms_mm": self.rms_mm, "motion": self.motion,
             "replies": self.replies, "result": self.result, "fault": self.fault,
             "verdict": str(self.verdict), "detail": self.detail, "recovered": self.recovered,
+            "chain": self.chain,
         }
 
 
@@ -94,6 +101,7 @@ class ReplayResult:
     #: per recovered copy read (its path), its damage record in words
     recovered: dict[str, str] = field(default_factory=dict)
     accept_recovered: bool = False  #: recovered copies do not fail the audit (still reported)
+    chain: chain_audit.ChainReport = field(default_factory=chain_audit.ChainReport)
 
     @property
     def counts(self) -> Counter[str]:
@@ -101,7 +109,7 @@ class ReplayResult:
 
     @property
     def ok(self) -> bool:
-        return (not self.problems and not any(f.damaged for f in self.files)
+        return (not self.problems and self.chain.ok and not any(f.damaged for f in self.files)
                 and not any(r.verdict in FAILING for r in self.rows)
                 and (self.accept_recovered or not self.recovered))
 
@@ -172,9 +180,11 @@ def audit_row(cycle: CycleRecord, check: Check) -> AuditRow:
 
 
 def replay(paths: Sequence[Path | str], filters: Filters | None = None, *, full: bool = False,
-           progress: Progress | None = None, accept_recovered: bool = False) -> ReplayResult:
+           progress: Progress | None = None, accept_recovered: bool = False,
+           public_key: Ed25519PublicKey | None = None) -> ReplayResult:
     """Read `paths` in order, assemble the cycles, filter and verify them; recovered copies
-    fail the result unless `accept_recovered`."""
+    fail the result unless `accept_recovered`; judge the hash chain over all of them (its
+    heads' signatures with `public_key`, when given)."""
     keep = (filters or Filters()).keep
     verifier = Verifier(full=full)
     assembler = Assembler()
@@ -183,6 +193,7 @@ def replay(paths: Sequence[Path | str], filters: Filters | None = None, *, full:
     problems: list[str] = []
     pending: list[CycleRecord] = []
     contexts: dict[Path, FileContext] = {}
+    trails: list[chain_audit.FileTrail] = []
 
     def verify_pending() -> None:
         rows.extend(audit_row(c, v) for c, v in
@@ -195,15 +206,25 @@ def replay(paths: Sequence[Path | str], filters: Filters | None = None, *, full:
             verify_pending()
 
     feed = assembler.feed
+    chained = chain_audit.CHAINED_TOPICS
     for index, path in enumerate(map(Path, paths)):
-        reader = RecordingReader(path, topics=TOPICS)
+        reader = RecordingReader(path, topics=TOPICS | chain_audit.TOPICS)
         started = False
+        trail = chain_audit.FileTrail(path, None)
         for batch in reader.batches():  # a chunk at a time: a cycle's messages, mostly
             if not started:  # metadata records precede the first message
                 contexts[path] = _context(path, reader, problems)
                 assembler.start_file(contexts[path])
+                trail = chain_audit.FileTrail(path, _run_record(reader))
                 started = True
+            fold = trail.fold
             for msg in batch:
+                if msg.topic in chained:
+                    fold(msg.topic, msg.log_time, msg.data)
+                elif msg.topic == CYCLE:
+                    trail.seal(msg)
+                if msg.topic not in TOPICS:
+                    continue
                 try:
                     ended = feed(msg)
                 except (ValueError, KeyError, TypeError) as err:
@@ -217,6 +238,10 @@ def replay(paths: Sequence[Path | str], filters: Filters | None = None, *, full:
         if not started:  # no message of the audit's topics: the metadata still says what it is
             contexts[path] = _context(path, reader, problems)
         reports.append(reader.report)
+        if not started:
+            trail = chain_audit.FileTrail(path, _run_record(reader))
+        trail.finish(reader.metadata)
+        trails.append(trail)
     take(assembler.finish())
     verify_pending()
     if assembler.late:
@@ -226,7 +251,16 @@ def replay(paths: Sequence[Path | str], filters: Filters | None = None, *, full:
     rows.sort(key=lambda r: r.started)
     recovered = {str(path): context.recovered for path, context in contexts.items()
                  if context.recovered}
-    return ReplayResult(rows, reports, problems, notes, recovered, accept_recovered)
+    chain = chain_audit.judge(trails, public_key)
+    unchained = {t.path.name for t in trails if t.previous is None}
+    for row in rows:
+        row.chain = chain.cycles.get(row.cycle_id, "none" if row.file in unchained else "ok")
+    return ReplayResult(rows, reports, problems, notes + chain.notes, recovered,
+                        accept_recovered, chain)
+
+
+def _run_record(reader: RecordingReader) -> dict[str, str] | None:
+    return next((data for name, data in reader.metadata if name == RUN_METADATA), None)
 
 
 def _context(path: Path, reader: RecordingReader, problems: list[str]) -> FileContext:
@@ -289,7 +323,10 @@ def totals(result: ReplayResult) -> list[str]:
         touched = sum(1 for r in result.rows if r.recovered and r.file == Path(path).name)
         lines.append(f"RECOVERED: {path}: {text}: {touched} cycle{'s' if touched != 1 else ''} "
                      "read from it, and what it lost no verdict can see")
-    lines += result.problems + [f"note: {n}" for n in result.notes]
+    lines.append(result.chain.summary())
+    lines += [f"  {name}: {verdict}" for name, verdict in result.chain.files.items()
+              if not verdict.startswith("OK")]
+    lines += result.problems + result.chain.problems + [f"note: {n}" for n in result.notes]
     accepted = " (recovered copies accepted)" if result.recovered else ""
     lines.append(f"AUDIT OK{accepted}" if result.ok else "AUDIT FAILED")
     return lines
@@ -307,6 +344,9 @@ def to_json(result: ReplayResult) -> str:
         "notes": result.notes,
         "recovered": result.recovered,
         "accept_recovered": result.accept_recovered,
+        "chain": {"ok": result.chain.ok, "links": result.chain.links,
+                  "signature": result.chain.signature, "files": result.chain.files,
+                  "problems": result.chain.problems},
     }, indent=1)
 
 
