@@ -62,7 +62,7 @@ _MAX_REQUEST = 8192
 class PlcFigures:
     up: bool
     round_trips_s: Sequence[float]  #: recent poll round trips, oldest first
-    poll_period_s: float
+    missed_heartbeats: int  #: pc_heartbeat slots skipped (overrun polls) since start
 
 
 @dataclass(frozen=True)
@@ -86,7 +86,7 @@ class LiveFigures:
 
 
 def plc_figures(client: PlcClient) -> PlcFigures:
-    return PlcFigures(client.connected, tuple(client.round_trips), client.cfg.poll_period)
+    return PlcFigures(client.connected, tuple(client.round_trips), client.missed_heartbeats)
 
 
 def robot_figures(client: RobotClient) -> LinkFigures:
@@ -164,10 +164,9 @@ def _plc_metrics(plc: PlcFigures) -> Iterator[Metric]:
     for q in ROUND_TRIP_QUANTILES if trips else ():
         family.add_metric([str(q)], _quantile(trips, q))
     yield family
-    # a poll longer than the period skips the next slot: one pc_heartbeat increment missed
-    yield _gauge("cellctl_plc_missed_heartbeats",
-                 "pc_heartbeat slots missed (polls longer than plc.poll_period) in the recent "
-                 "polls", sum(1 for t in trips if t > plc.poll_period_s))
+    yield _counter("cellctl_plc_missed_heartbeats",
+                   "pc_heartbeat slots skipped since start (polls that overran plc.poll_period)",
+                   plc.missed_heartbeats)
 
 
 def _gauge(name: str, doc: str, value: float) -> GaugeMetricFamily:

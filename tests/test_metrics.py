@@ -125,7 +125,7 @@ async def test_driver_figures_are_read_at_scrape_time(
     median = got[("cellctl_plc_poll_round_trip_seconds", (("quantile", "0.5"),))]
     worst = got[("cellctl_plc_poll_round_trip_seconds", (("quantile", "1.0"),))]
     assert 0 < median <= worst < 1.0
-    assert ("cellctl_plc_missed_heartbeats", ()) in got
+    assert 0 <= got[("cellctl_plc_missed_heartbeats_total", ())] <= plc.missed_heartbeats
     assert got[("cellctl_robot_link_up", ())] == 1
     assert got[("cellctl_robot_reconnects_total", ())] == 2
     assert got[("cellctl_mocap_link_up", ())] == 0

@@ -21,6 +21,7 @@ import structlog
 
 from cellctl.commands import load_config_or_explain
 from cellctl.io.plc_modbus import StatusBlock
+from cellctl.live import ListenError
 from cellctl.logs import LOG_LEVELS, configure_logging
 from cellctl.runtime import CellRuntime, RecipeReloadResult
 from cellctl.states import State
@@ -92,6 +93,11 @@ async def serve(cfg: Any) -> int:
     loop.add_signal_handler(signal.SIGHUP, reload_wanted.set)
     try:
         await runtime.start()
+    except ListenError as err:  # a port in use: the message names the key (live.port...)
+        log.error("start_failed", error=str(err))
+        print(f"cellctl run: cannot start: {err}", file=sys.stderr)
+        await runtime.close()
+        return 1
     except OSError as err:  # e.g. the log directory cannot be written
         log.error("start_failed", error=str(err))
         what = f"{err.filename}: {err.strerror}" if err.filename else str(err)

@@ -179,6 +179,9 @@ class PlcClient:
         #: turns of the poll loop: polls, connection attempts, and every BACKOFF_TICK of a
         #: reconnect backoff. It stops only when the loop hangs (the systemd watchdog's cue)
         self.polls = 0
+        #: pc_heartbeat slots skipped since start: polls that overran `poll_period` (each
+        #: full period overrun is one increment the PLC did not see)
+        self.missed_heartbeats = 0
         self._open_link = open_link
         self._clock = clock
         self._limits = HealthLimits.from_config(cfg)
@@ -346,6 +349,7 @@ class PlcClient:
             due += self.cfg.poll_period
             now = self._clock()
             if due < now:  # overran: keep the period, skip the missed slots
+                self.missed_heartbeats += 1 + int((now - due) / self.cfg.poll_period)
                 due = now
             # a plain sleep, short (one poll period): at 50 Hz threading.Event.wait costs a
             # third of a percent of a core more (bench/cycle.py, 2-core reference VM)

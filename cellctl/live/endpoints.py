@@ -26,10 +26,10 @@ class Endpoints:
             self.live.close()
 
 
-def start_endpoints(config: CellConfig) -> Endpoints:
-    """Start the enabled endpoints; ListenError (naming the key) if one cannot listen,
-    and then none is left running."""
-    endpoints = Endpoints(Metrics())
+def start_endpoints(config: CellConfig, metrics: Metrics | None = None) -> Endpoints:
+    """Start the enabled endpoints (serving `metrics`, a new one if None); ListenError
+    (naming the key) if one cannot listen, and then none is left running."""
+    endpoints = Endpoints(Metrics() if metrics is None else metrics)
     try:
         if config.metrics.enabled:
             endpoints.metrics_server = MetricsServer(endpoints.metrics, config.metrics)

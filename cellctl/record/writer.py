@@ -119,6 +119,7 @@ class _File:
 
     def __init__(self, path: Path, metadata: dict[str, str], chunk_bytes: int) -> None:
         self.path = path
+        self.flushed_bytes = 0  #: the file's size at its last flush
         self.stream: IO[bytes] = open(path, "xb")  # noqa: SIM115 - closed in close()
         try:
             self.writer = Writer(self.stream, chunk_size=chunk_bytes,
@@ -158,6 +159,7 @@ class _File:
         if fsync:
             os.fsync(self.stream.fileno())
         self.dirty = False
+        self.flushed_bytes = self.stream.tell()
 
     def size(self) -> int:
         return self.stream.tell()
@@ -167,6 +169,7 @@ class _File:
             self.writer.finish()
             self.stream.flush()
             os.fsync(self.stream.fileno())
+            self.flushed_bytes = self.stream.tell()
         finally:
             self.stream.close()
 
@@ -188,6 +191,7 @@ class Recorder:
         chunk_bytes: int = 1 * MiB,
         markers_hz: float = 20.0,
         reserve_bytes: int = 0,
+        on_message: Callable[[str, int, bytes], None] | None = None,
     ) -> None:
         if queue_size < 1:
             raise ValueError("queue_size must be positive")
@@ -200,6 +204,11 @@ class Recorder:
         #: free space below this is LOW_SPACE (checked at each open and flush tick; 0: never)
         self._reserve_bytes = reserve_bytes
         self._health = RecorderHealth()
+        #: a tap given every message written, on the writer thread (`(topic, log_time_ns,
+        #: json bytes)`: the live view); it must not block
+        self._on_message = on_message
+        #: bytes of the files closed so far (the open one's size is added on reading)
+        self._closed_bytes = 0
         #: /markers is a view for people: at most this rate per window (<= 0: every frame)
         self._markers_ns = int(1e9 / markers_hz) if markers_hz > 0 else 0
         self._markers_last: dict[str, int] = {}
@@ -231,6 +240,18 @@ class Recorder:
     def health(self) -> RecorderHealth:
         """The writer's last word on the record: cheap and thread-safe (no I/O here)."""
         return self._health
+
+    @property
+    def queue_depth(self) -> int:
+        """Events waiting for the writer now."""
+        return len(self._queue)
+
+    @property
+    def bytes_written(self) -> int:
+        """Bytes in the recording files of this run, as of the last flush (at most a
+        second old): the closed files and the open one."""
+        f = self._file
+        return self._closed_bytes + (f.flushed_bytes if f is not None else 0)
 
     # -- life cycle ------------------------------------------------------------------------
 
@@ -452,6 +473,9 @@ class Recorder:
             for name, data in messages:
                 self._file.add(name, t_ns, data)
             self.stats.written += len(messages)
+            if self._on_message is not None:
+                for name, data in messages:
+                    self._on_message(name, t_ns, data)
         except OSError as err:
             self._write_failed(err)
 
@@ -565,9 +589,12 @@ class Recorder:
         if self._metadata.calibration is not None:
             frames = foxglove.calibration_frames(self._metadata.calibration)
             if frames:
-                self._file.add(schemas.TF, time.time_ns(),
-                               encode(foxglove.frame_transforms(time.time_ns(), frames)))
+                t_ns = time.time_ns()
+                data = encode(foxglove.frame_transforms(t_ns, frames))
+                self._file.add(schemas.TF, t_ns, data)
                 self.stats.written += 1
+                if self._on_message is not None:
+                    self._on_message(schemas.TF, t_ns, data)
         # only now that the new file is open: a failed open deletes nothing
         prune(self._log_dir, path, self._retention, open_reserve=self._rotation.split_bytes)
 
@@ -580,6 +607,7 @@ class Recorder:
         except OSError as err:
             self.stats.errors += 1
             log.error("recording_finish_failed", path=str(f.path), error=str(err))
+        self._closed_bytes += f.flushed_bytes
 
     def _reopen(self) -> bool:
         if time.monotonic() < self._retry_open:

@@ -43,6 +43,7 @@ from cellctl.io.robot import Motion, RobotClient, RobotLost
 from cellctl.record import Recorder, RecorderState, RunMetadata
 from cellctl.runtime.activities import Activities, MotionGate
 from cellctl.runtime.journal import SEQUENCE_FILE, CycleJournal, IdSequence
+from cellctl.runtime.monitoring import Monitoring
 from cellctl.runtime.supervisor import Supervisor
 from cellctl.solver import Calibration
 from cellctl.states import CellMachine, FaultInput
@@ -160,6 +161,7 @@ class CellRuntime:
         self.robot = RobotClient(cfg.robot, on_line=self._robot_line, on_fault=self._robot_fault)
         self.mocap: MocapSource = open_source(cfg.mocap)
         calibration = self._load_calibration(state_dir / CALIBRATION_FILE)
+        self.monitoring = Monitoring(cfg)
         rec = cfg.recording
         self.recorder = Recorder(
             log_dir, RunMetadata.for_run(
@@ -167,8 +169,11 @@ class CellRuntime:
                 calibration=None if calibration is None else calibration.to_dict()),
             split_bytes=rec.split_bytes, split_seconds=rec.split_hours * 3600.0,
             retention_files=rec.keep_files, retention_bytes=rec.keep_bytes,
-            reserve_bytes=rec.reserve_bytes)
-        self.journal = CycleJournal(self.recorder, IdSequence(state_dir / SEQUENCE_FILE))
+            reserve_bytes=rec.reserve_bytes, on_message=self.monitoring.tap)
+        self.journal = CycleJournal(self.recorder, IdSequence(state_dir / SEQUENCE_FILE),
+                                    self.monitoring.metrics)
+        if calibration is not None:
+            self.journal.calibration_in_use(calibration.created)
         self.machine = CellMachine(recipes=frozenset(cfg.recipes),
                                    calibrated=calibration is not None, safety=self.plc.safety,
                                    recording_required=rec.required, recording_ok=False,
@@ -205,7 +210,10 @@ class CellRuntime:
     # --- life cycle -----------------------------------------------------------------------
 
     async def start(self) -> None:
-        """Open the recording, bring the drivers up, ask the robot WHERE."""
+        """Listen for the live view and the metrics (ListenError naming the key), open the
+        recording, bring the drivers up, ask the robot WHERE."""
+        self.monitoring.start(self.machine.state, plc=self.plc, robot=self.robot,
+                              mocap=self.mocap, recorder=self.recorder)
         self.journal.open()
         self._mirror()
         await self.plc.start()
@@ -216,7 +224,9 @@ class CellRuntime:
             log.error("robot_not_connected", reason=err.reason)
             self.supervisor.robot_lost()
         self.supervisor.start({"cell-plc-events": self._pump_plc(),
-                               "cell-health": self._watch_health()})
+                               "cell-health": self._watch_health(),
+                               "cell-idle-markers": self.monitoring.idle_markers(
+                                   self.mocap, lambda: self.journal.window_open)})
         log.info("cell_started", state=self.machine.state.name, plc=self.plc.where,
                  robot=self.robot.endpoint, mocap=self.mocap.endpoint,
                  recording=str(self.journal.path))
@@ -242,6 +252,7 @@ class CellRuntime:
         await self.mocap.close()
         await self.plc.close()
         await asyncio.to_thread(self.journal.close)
+        await asyncio.to_thread(self.monitoring.close)  # the view shows the end of the run
         log.info("cell_stopped")
 
     # --- inputs -------------------------------------------------------------------------

@@ -7,6 +7,8 @@ processor). A run opens on the machine's word (`CycleStarted`, `Calibrate`) and 
 when it ends (`CycleEnded`; the calibration activity is over); it then closes at
 `settle()`, which the core calls once the input that ended it has had all its effects:
 the run's last transition and its fault are part of it, and the flush (fsync) covers them.
+What it records it also counts in the metrics (cellctl.metrics): cycles by result and
+residual, faults, the state, PLC losses, the calibration in use.
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ from cellctl.faults import FaultCode
 from cellctl.io.mocap import MarkerFrame
 from cellctl.io.plc_modbus import CommandEdge, PlcEvent, PlcLost, SafetyChanged, StatusBlock
 from cellctl.logs import add_processor
+from cellctl.metrics import Metrics
 from cellctl.record import Recorder, RecorderHealth
 from cellctl.transform import Oat
 
@@ -158,8 +161,10 @@ class OpenCycle:
 class CycleJournal:
     """The runs and the one door to the recorder (no other part of the runtime calls it)."""
 
-    def __init__(self, recorder: Recorder, ids: IdSequence) -> None:
+    def __init__(self, recorder: Recorder, ids: IdSequence,
+                 metrics: Metrics | None = None) -> None:
         self.recorder = recorder
+        self.metrics = Metrics() if metrics is None else metrics
         self._ids = ids
         #: the run in progress (a cycle or a calibration), None between runs
         self.run: RunId | None = None
@@ -270,6 +275,8 @@ class CycleJournal:
                      phases=summary["phases"], fault=fault)
             self._count_unrecorded(summary)
             self.recorder.cycle_summary(summary)
+            self.metrics.cycle_ended(result, residual_mm=None if cycle.solution is None
+                                     else cycle.solution["rms_mm"])
         elif not self._result_recorded:  # cut short (a fault, a shutdown): its end, its kind
             cut = self._run_fault
             self.recorder.calibration_result(
@@ -298,6 +305,7 @@ class CycleJournal:
     def transition(self, source: State, dest: State, trigger: str) -> None:
         log.info("transition", source=source.name, dest=dest.name, trigger=trigger)
         self.recorder.transition(self.run_id, source.name, dest.name, trigger)
+        self.metrics.set_state(dest)
         if self.cycle is not None:
             self.cycle.enter(PHASES.get(dest), time.monotonic())
 
@@ -307,6 +315,7 @@ class CycleJournal:
         if self.run is not None and self._run_fault is None:
             self._run_fault = (code, reason)
         self.recorder.fault(self.run_id, int(code), code.name, reason, state.name)
+        self.metrics.fault(code)
 
     def plc_in(self, event: PlcEvent) -> None:
         values: dict[str, Any]
@@ -319,6 +328,7 @@ class CycleJournal:
                       "robot_ready": event.safety.robot_ready}
         elif isinstance(event, PlcLost):
             values = {"link": "lost", "reason": event.reason}
+            self.metrics.plc_lost()
         else:
             values = {"link": "restored"}
         self.recorder.plc("in", values)
@@ -342,6 +352,11 @@ class CycleJournal:
         if kind == "move" and self.cycle is not None:
             self.cycle.motion = oat
         self.recorder.motion(self.run_id, kind, oat, seq)
+
+    @property
+    def window_open(self) -> bool:
+        """A window collects frames now."""
+        return self._window is not None
 
     def open_window(self, window: Window) -> list[MarkerFrame]:
         """The list a collection of frames fills; its frames are recorded at `close_window`,
@@ -386,3 +401,8 @@ class CycleJournal:
     def set_calibration(self, calibration: dict[str, Any]) -> None:
         """The calibration now in use (the recording's metadata follows it)."""
         self.recorder.set_calibration(calibration)
+        self.calibration_in_use(calibration["created"])
+
+    def calibration_in_use(self, created: str) -> None:
+        """The metrics' calibration age: when the calibration in use was made (ISO 8601)."""
+        self.metrics.calibrated(datetime.fromisoformat(created).timestamp())
