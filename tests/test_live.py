@@ -3,12 +3,9 @@ over loopback (websockets' client; raw sockets for a client that never reads).""
 
 from __future__ import annotations
 
-import base64
-import contextlib
 import json
 import os
 import socket
-import struct
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -19,16 +16,13 @@ import orjson
 import pytest
 import structlog
 import structlog.testing
-from websockets.sync.client import ClientConnection, connect
+from live_helpers import FoxgloveClient, stuck_client
 
 from cellctl.config import LiveConfig
 from cellctl.live import ListenError, LiveServer, gate, layout
 from cellctl.record import foxglove, schemas
 from cellctl.record.payloads import encode
 from cellctl.transform import Transform
-
-SUBPROTOCOL = "foxglove.sdk.v1"
-MESSAGE_DATA = 0x01  # binary opcode of a message on a subscription
 
 
 def _until(done: Callable[[], bool], timeout: float = 5.0, what: str = "condition") -> None:
@@ -37,48 +31,6 @@ def _until(done: Callable[[], bool], timeout: float = 5.0, what: str = "conditio
         if time.monotonic() > deadline:
             raise AssertionError(f"timed out waiting for {what}")
         time.sleep(0.005)
-
-
-class FoxgloveClient:
-    """The client side of the protocol: channels from `advertise`, subscribe, decode data."""
-
-    def __init__(self, port: int) -> None:
-        self._stack = contextlib.ExitStack()
-        self.ws: ClientConnection = self._stack.enter_context(connect(
-            f"ws://127.0.0.1:{port}", subprotocols=[SUBPROTOCOL],  # type: ignore[list-item]
-            max_queue=None, close_timeout=1))  # a test reads what it needs, not everything
-        self.server_info = self._json("serverInfo")
-        self.channels: dict[str, dict[str, Any]] = {}
-        while len(self.channels) < len(schemas.TOPICS):
-            for channel in self._json("advertise")["channels"]:
-                self.channels[channel["topic"]] = channel
-        self.subscriptions: dict[int, str] = {}
-
-    def _json(self, op: str) -> dict[str, Any]:
-        while True:
-            frame = self.ws.recv(timeout=5)
-            if isinstance(frame, str) and json.loads(frame)["op"] == op:
-                return json.loads(frame)  # type: ignore[no-any-return]
-
-    def subscribe(self, *topics: str) -> None:
-        subs = []
-        for topic in topics:
-            sub_id = len(self.subscriptions) + 1
-            self.subscriptions[sub_id] = topic
-            subs.append({"id": sub_id, "channelId": self.channels[topic]["id"]})
-        self.ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
-
-    def messages(self, timeout: float = 5.0) -> Iterator[tuple[str, int, dict[str, Any]]]:
-        """(topic, log time ns, decoded JSON) of each message that arrives."""
-        deadline = time.monotonic() + timeout
-        while True:
-            frame = self.ws.recv(timeout=max(0.01, deadline - time.monotonic()))
-            if isinstance(frame, bytes) and frame[0] == MESSAGE_DATA:
-                sub_id, t_ns = struct.unpack_from("<IQ", frame, 1)
-                yield self.subscriptions[sub_id], t_ns, json.loads(frame[13:])
-
-    def close(self) -> None:
-        self._stack.close()
 
 
 @pytest.fixture
@@ -208,30 +160,9 @@ def test_a_full_queue_drops_the_oldest_and_counts_them() -> None:
         live.close()
 
 
-def _stuck_client(port: int, channel_ids: list[int]) -> socket.socket:
-    """A raw socket that does the WebSocket handshake, subscribes, and never reads again."""
-    sock = socket.create_connection(("127.0.0.1", port))
-    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
-    key = base64.b64encode(os.urandom(16)).decode()
-    sock.sendall((f"GET / HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nUpgrade: websocket\r\n"
-                  f"Connection: Upgrade\r\nSec-WebSocket-Key: {key}\r\n"
-                  f"Sec-WebSocket-Version: 13\r\nSec-WebSocket-Protocol: {SUBPROTOCOL}\r\n\r\n"
-                  ).encode())
-    response = b""
-    while b"\r\n\r\n" not in response:
-        response += sock.recv(1)
-    assert response.startswith(b"HTTP/1.1 101"), response
-    subs = [{"id": i + 1, "channelId": c} for i, c in enumerate(channel_ids)]
-    payload = json.dumps({"op": "subscribe", "subscriptions": subs}).encode()
-    mask = os.urandom(4)
-    header = bytes([0x81, 0x80 | 126]) + struct.pack(">H", len(payload))
-    sock.sendall(header + mask + bytes(b ^ mask[i % 4] for i, b in enumerate(payload)))
-    return sock
-
-
 def test_a_client_that_never_reads_blocks_neither_publish_nor_other_clients(
         server: LiveServer, client: FoxgloveClient) -> None:
-    stuck = _stuck_client(server.port, [client.channels[t.name]["id"] for t in schemas.TOPICS])
+    stuck = stuck_client(server.port, [client.channels[t.name]["id"] for t in schemas.TOPICS])
     try:
         _until(lambda: server.wants(schemas.LOG), what="the stuck client's subscription")
         client.subscribe(schemas.CYCLE)
@@ -351,7 +282,7 @@ def test_close_lets_go_of_every_socket_even_a_stuck_clients() -> None:
     live = LiveServer(LiveConfig(port=0))
     live.start()
     viewer = FoxgloveClient(live.port)
-    stuck = _stuck_client(live.port, [viewer.channels[schemas.LOG]["id"]])
+    stuck = stuck_client(live.port, [viewer.channels[schemas.LOG]["id"]])
     _until(lambda: live.wants(schemas.LOG), what="the stuck client's subscription")
     for i in range(2000):  # enough to park the stuck client's server side in the gate
         live.publish(schemas.LOG, i, b'{"message":"' + b"x" * 4000 + b'"}')

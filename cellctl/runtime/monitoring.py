@@ -78,10 +78,6 @@ class Monitoring:
             recorder=lambda: RecorderFigures(recorder.queue_depth, recorder.stats.dropped,
                                              recorder.bytes_written),
             live=None if live is None else (lambda: live_figures(live))))
-        for name, server in (("live", live), ("metrics", endpoints.metrics_server)):
-            if server is not None:
-                section = getattr(self.cfg, name)
-                log.info("endpoint_listening", endpoint=name, host=section.host, port=server.port)
 
     def close(self) -> None:
         if self.endpoints is not None:
