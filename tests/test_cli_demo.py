@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+import re
 import shutil
 import signal
 import subprocess
@@ -10,6 +12,9 @@ import sysconfig
 from pathlib import Path
 
 import pytest
+from live_helpers import FoxgloveClient
+
+from cellctl.record import schemas
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -90,3 +95,33 @@ def test_demo_refuses_a_logs_path_it_cannot_use_before_starting(tmp_path: Path) 
         done = _cellctl("demo", "--logs", str(logs), cwd=tmp_path)
         assert done.returncode == 2 and says in done.stderr and done.stdout == ""
         assert "Traceback" not in done.stderr
+
+
+@pytest.mark.slow
+def test_demo_live_serves_the_view_during_and_after_the_demo_until_ctrl_c(
+        tmp_path: Path) -> None:
+    logs = tmp_path / "logs"
+    proc = subprocess.Popen([sys.executable, "-m", "cellctl.cli", "demo", "--cycles", "1",
+                             "--live", "--live-port", "0", "--logs", str(logs)], cwd=tmp_path,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout is not None
+        announced = next(line for line in proc.stdout if line.startswith("live view: "))
+        url, layout = re.fullmatch(r"live view: (ws://\S+) .*layout: (\S+) .*\n",
+                                   announced).groups()  # type: ignore[union-attr]
+        assert json.loads(Path(layout).read_text())["content"], "a Foxglove layout"
+        next(line for line in proc.stdout if "live view stays up" in line)
+        assert proc.poll() is None, "the demo waits for Ctrl-C"
+        viewer = FoxgloveClient(int(url.rsplit(":", 1)[1]))  # after the demo: still served
+        try:
+            viewer.subscribe(schemas.CYCLE)  # latched: the demo's cycle, at once
+            topic, _, summary = next(viewer.messages(timeout=10))
+            assert topic == schemas.CYCLE and summary["result"] == "ok"
+        finally:
+            viewer.close()
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    assert proc.returncode == 0, err
+    assert "demo OK" in out and "Traceback" not in out + err

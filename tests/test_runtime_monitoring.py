@@ -163,3 +163,31 @@ def test_run_with_the_live_port_in_use_exits_1_naming_the_key(tmp_path: Path) ->
     assert done.returncode == 1, err
     assert err.count("\n") == 0 and "live.port" in err and str(port) in err, err
     assert "Traceback" not in err
+
+
+async def test_between_windows_marker_frames_are_read_for_a_subscriber_only(
+        cell: SimCell) -> None:
+    live = live_of(cell)
+    assert not cell.runtime.journal.window_open  # Idle, not calibrated: no window runs
+    recipe = cell.cfg.recipe(RECIPE)
+    assert recipe is not None
+    cell.operator.place_casting(recipe)  # its markers are in the frames
+    sent_before = live.stats.sent
+    await asyncio.sleep(0.5)
+    assert live.stats.sent == sent_before, "nobody subscribes: nothing is sent"
+    viewer = await asyncio.to_thread(FoxgloveClient, live.port)
+    try:
+        viewer.subscribe(schemas.MARKERS)
+
+        def first_markers() -> tuple[int, dict[str, Any]]:
+            return next((t, m) for topic, t, m in viewer.messages(timeout=10)
+                        if topic == schemas.MARKERS)
+
+        t1, scene = await asyncio.to_thread(first_markers)
+        t2, _ = await asyncio.to_thread(first_markers)
+    finally:
+        viewer.close()
+    (entity,) = scene["entities"]
+    assert entity["metadata"] == [{"key": "window", "value": "idle"}]
+    assert len(entity["spheres"]) == len(recipe.markers.points()), "the casting's markers"
+    assert t2 - t1 >= 0.9e9 / cell.cfg.live.markers_hz, "at most at the capped rate"

@@ -6,7 +6,9 @@ and the simulated PLC drives it as an operator would. Each phase prints one line
 table closes the run with, per cycle, the motion sent, the positioning error against the
 simulated truth and the cycle time. `--fault` takes one cycle down the fault path and
 back (RESET). Exit 1 when a cycle fails; Ctrl-C or SIGTERM stop it cleanly (the
-recording is closed) with exit 130 or 143.
+recording is closed) with exit 130 or 143. `--live` serves the live Foxglove view
+(`[live]` defaults, ws://127.0.0.1:8765) during the demo and after it until Ctrl-C (then
+the exit code is the demo's), and writes the cell's Foxglove layout next to the log.
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from cellctl import argtypes
-from cellctl.config import load_config
+from cellctl.config import CellConfig, load_config
 from cellctl.demo import (
     FAULTS,
     CycleReport,
@@ -33,6 +35,8 @@ from cellctl.demo import (
     summary_table,
     tolerance_text,
 )
+from cellctl.live import ListenError
+from cellctl.live.layout import layout_json
 from cellctl.logs import configure_logging
 from cellctl.runtime import stamp
 
@@ -45,6 +49,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="take one cycle down this fault path, then RESET")
     parser.add_argument("--seed", type=argtypes.non_negative_int, default=0,
                         help="seed of the casting poses and the marker noise (default 0)")
+    parser.add_argument("--live", action="store_true",
+                        help="serve the live Foxglove view (ws://127.0.0.1:8765) during the "
+                             "demo and after it, until Ctrl-C")
+    parser.add_argument("--live-port", type=argtypes.non_negative_int, default=None,
+                        metavar="PORT", help="the live view's port (default live.port, 8765; "
+                                             "0: any free one, printed)")
 
 
 def _logs_problem(logs: Path) -> str | None:
@@ -68,7 +78,28 @@ def run(args: argparse.Namespace) -> int:
     if problem:
         print(f"cellctl demo: {problem}", file=sys.stderr)
         return 2
-    return asyncio.run(demo(args.cycles, args.logs, args.fault, args.seed))
+    live = args.live or args.live_port is not None
+    return asyncio.run(demo(args.cycles, args.logs, args.fault, args.seed, live=live,
+                            live_port=args.live_port))
+
+
+def _with_live(base: CellConfig, port: int | None) -> CellConfig:
+    update: dict[str, object] = {"enabled": True}
+    if port is not None:
+        update["port"] = port
+    return base.model_copy(update={"live": base.live.model_copy(update=update)})
+
+
+def _announce_live(cell: SimCell, logs: Path) -> None:
+    """Where to watch: the URL, and the layout (the one in docs/foxglove/, written here)."""
+    endpoints = cell.runtime.monitoring.endpoints
+    if endpoints is None or endpoints.live is None:
+        return
+    layout = logs / "cellctl-foxglove-layout.json"
+    layout.write_text(layout_json(), encoding="utf-8")
+    print(f"live view: ws://{cell.cfg.live.host}:{endpoints.live.port} (Foxglove: Open "
+          f"connection > Foxglove WebSocket); layout: {layout} (Foxglove: Layouts > Import)",
+          flush=True)
 
 
 async def _run_cycles(cell: SimCell, cycles: int, fault: FaultKind | None,
@@ -86,19 +117,24 @@ async def _run_cycles(cell: SimCell, cycles: int, fault: FaultKind | None,
             n, cycles, code, fault if n == fault_at else None))
 
 
-async def demo(cycles: int, logs: Path, fault: FaultKind | None, seed: int) -> int:
+async def demo(cycles: int, logs: Path, fault: FaultKind | None, seed: int,
+               live: bool = False, live_port: int | None = None) -> int:
     """Run the demo; Ctrl-C or SIGTERM stops it cleanly and the exit code is 128 + the
-    signal number. A signal cancels the cycles only, never the controller's close, so
-    the recording always gets its footer."""
+    signal number (with `live`, once the cycles are done, it is the end the demo waits for:
+    the exit code is then the demo's). A signal cancels the cycles only, never the
+    controller's close, so the recording always gets its footer."""
     log_file = logs / f"demo-{stamp()}.log"
     reports: list[CycleReport] = []
     recording = None
     loop = asyncio.get_running_loop()
     work: asyncio.Task[None] | None = None
     stopped_by: list[signal.Signals] = []
+    stopped = asyncio.Event()
+    lingered = False
 
     def stop(sig: signal.Signals) -> None:
-        if not stopped_by:
+        stopped.set()
+        if not stopped_by and not lingered:
             stopped_by.append(sig)
             if work is not None:
                 work.cancel()
@@ -109,14 +145,24 @@ async def demo(cycles: int, logs: Path, fault: FaultKind | None, seed: int) -> i
             tempfile.TemporaryDirectory(prefix="cellctl-demo-") as state:
         configure_logging("info", json=True, stream=stream)
         base = load_config(reference_config_path(), log_warnings=False)
+        if live:
+            base = _with_live(base, live_port)
         try:
             async with sim_cell(base, state_dir=Path(state), log_dir=logs, seed=seed) as cell:
                 recording = cell.runtime.recording
+                _announce_live(cell, logs)
                 if not stopped_by:  # a signal during start-up: straight to the close
                     work = asyncio.create_task(_run_cycles(cell, cycles, fault, reports))
                     await asyncio.wait([work])
                     if not work.cancelled():
                         work.result()  # the failure of a step, if any
+                if live and not stopped_by:
+                    lingered = True
+                    print("demo done; the live view stays up until Ctrl-C", flush=True)
+                    await stopped.wait()
+        except ListenError as err:
+            print(f"cellctl demo: cannot start the live view: {err}", file=sys.stderr)
+            return 1
         except (TimeoutError, RuntimeError, OSError) as err:
             print(f"cellctl demo: stopped: {err}", file=sys.stderr)
         finally:
