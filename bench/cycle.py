@@ -16,6 +16,12 @@ time.monotonic() (CLOCK_MONOTONIC, shared on Linux). Per cycle it measures:
 Targets: START->MOVE p99 < 3 poll periods + the measuring window; STOP p99 < one poll
 period; idle CPU < 2 % of a core. Prints each figure and whether its target is met;
 exit 0 when all are met, 1 otherwise.
+
+`--live viewer` runs the controller with the live Foxglove view on and one viewer (a
+client in another process, bench/live.py's, subscribed to every topic and reading all);
+`--live stuck` with a client that subscribes to everything and never reads. The idle
+CPU target is the one without a client: a viewer of /markers makes the idle cell read
+frames at live.markers_hz for it (docs/operation.md has the figures of each).
 """
 
 from __future__ import annotations
@@ -23,6 +29,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import multiprocessing as mp
+import subprocess
 import sys
 import tempfile
 import time
@@ -31,12 +38,14 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from live import VIEWER, stuck_client  # bench/live.py's clients (bench/ is on the path)
 
 from cellctl.config import example_config_path, load_config
 from cellctl.contract import Command, StatusBit
 from cellctl.demo import Operator, Sims, point_at
 from cellctl.io.plc_modbus import PlcEvent, SafetyChanged
 from cellctl.logs import configure_logging
+from cellctl.record import schemas
 from cellctl.runtime import CellRuntime
 from cellctl.states import State
 from cellctl.systemd import Notifier, WatchdogFeeder
@@ -157,7 +166,35 @@ async def bare_timer_cpu(period: float, seconds: float = 3.0) -> float:
     return (time.process_time() - cpu) / (loop.time() - t0)
 
 
-async def controller(cycles: int, seed: int) -> int:
+LiveMode = str  # "none", "viewer", "stuck"
+
+
+def with_live(cfg: Any, mode: LiveMode) -> Any:
+    if mode == "none":
+        return cfg
+    return cfg.model_copy(update={"live": cfg.live.model_copy(update={"enabled": True,
+                                                                       "port": 0})})
+
+
+async def attach_client(rt: CellRuntime, mode: LiveMode) -> Any:
+    """The live client of `mode`, subscribed to every topic once this returns."""
+    endpoints = rt.monitoring.endpoints
+    if mode == "none" or endpoints is None or endpoints.live is None:
+        return None
+    live = endpoints.live
+    client: Any
+    if mode == "viewer":
+        client = subprocess.Popen([sys.executable, "-c", VIEWER, str(live.port), "1e6",
+                                   str(len(schemas.TOPICS))], stdout=subprocess.DEVNULL)
+    else:
+        client = await asyncio.to_thread(stuck_client, live.port)
+    async with asyncio.timeout(20):
+        while not live.wants(schemas.MOCAP):
+            await asyncio.sleep(0.01)
+    return client
+
+
+async def controller(cycles: int, seed: int, live_mode: LiveMode = "none") -> int:
     ctx = mp.get_context("spawn")
     here, there = ctx.Pipe()
     child = ctx.Process(target=cell_side, args=(there, cycles, seed), daemon=True)
@@ -165,7 +202,7 @@ async def controller(cycles: int, seed: int) -> int:
     loop = asyncio.get_running_loop()
     ports = await loop.run_in_executor(None, here.recv)
     base = load_config(example_config_path(), log_warnings=False)
-    cfg = point_at(base, *ports)
+    cfg = with_live(point_at(base, *ports), live_mode)
     floor = await bare_timer_cpu(cfg.plc.poll_period)
     seen: list[float] = []
     marks: dict[str, list[Mark]] = {}
@@ -186,16 +223,29 @@ async def controller(cycles: int, seed: int) -> int:
         rt.plc.next_event = spy  # type: ignore[method-assign]
 
         await rt.start()
+        client = await attach_client(rt, live_mode)
         here.send("go")
         result = await loop.run_in_executor(None, listen, here, marks)
+        live = rt.monitoring.endpoints.live if rt.monitoring.endpoints else None
+        stats = live.stats if live is not None else None
         await rt.close()
+        if isinstance(client, subprocess.Popen):
+            client.terminate()
+            client.wait(10)
+        elif client is not None:
+            client.close()
     child.join(10)
+    print(f"live view: {live_mode}" + ("" if stats is None else
+          f" (sent {stats.sent}, dropped {stats.dropped}, marker frames throttled "
+          f"{stats.throttled})"))
     return report(cfg.plc.poll_period, cfg.solver.measure_frames / MOCAP_HZ, cycles, result,
-                  seen, marks, floor)
+                  seen, marks, floor, idle_judged=live_mode == "none")
 
 
 def report(poll: float, window: float, cycles: int, result: dict[str, Any], seen: list[float],
-           marks: dict[str, list[Mark]], floor: float) -> int:
+           marks: dict[str, list[Mark]], floor: float, idle_judged: bool = True) -> int:
+    """Print the figures; `idle_judged` False: a live client watches /markers, so the idle
+    cell reads frames for it and the idle target (a cell nobody watches) does not apply."""
     start_move = [v * 1e3 for v in result["start_move"]]
     drops = result["drops"]
     # the driver sees each drop once (recovering raises the bits again: no drop event)
@@ -208,8 +258,12 @@ def report(poll: float, window: float, cycles: int, result: dict[str, Any], seen
     stop_target = poll * 1e3
     met = {"move": percentile(start_move, 99) < move_target,
            "stop": percentile(from_seen, 99) < stop_target, "idle": idle < IDLE_CPU_TARGET}
+    if not idle_judged:
+        del met["idle"]
 
     def verdict(name: str) -> str:
+        if name not in met:
+            return "not judged: a live client watches /markers"
         return "met" if met[name] else "MISSED"
 
     print(f"cellctl bench/cycle.py: {cycles} cycles + {cycles} safety drops; poll "
@@ -239,8 +293,11 @@ def main() -> int:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--cycles", type=int, default=200)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--live", choices=("none", "viewer", "stuck"), default="none",
+                        help="the live view off (none), on with one viewer reading "
+                             "everything, or on with a client that never reads")
     args = parser.parse_args()
-    return asyncio.run(controller(args.cycles, args.seed))
+    return asyncio.run(controller(args.cycles, args.seed, args.live))
 
 
 if __name__ == "__main__":

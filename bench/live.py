@@ -203,7 +203,7 @@ def _subscribe_all(ids: list[int]) -> bytes:
                                            for i, c in enumerate(ids)]})
 
 
-def _stuck_client(port: int) -> socket.socket:
+def stuck_client(port: int) -> socket.socket:
     """Handshake, subscribe to every channel, never read again (as tests/test_live.py)."""
     ids = _channel_ids(port)
     sock = socket.create_connection(("127.0.0.1", port))
@@ -258,7 +258,7 @@ def bench_publish() -> None:
         if label.startswith("one client sub"):
             _viewer(live.port, stop)
         elif label.startswith("one client never"):
-            stuck = _stuck_client(live.port)
+            stuck = stuck_client(live.port)
         deadline = time.monotonic() + 5
         while label != "no client" and not live.wants(schemas.MOCAP):
             if time.monotonic() > deadline:
