@@ -17,9 +17,10 @@ Targets: START->MOVE p99 < 3 poll periods + the measuring window; STOP p99 < one
 period; idle CPU < 2 % of a core. Prints each figure and whether its target is met;
 exit 0 when all are met, 1 otherwise.
 
-`--live viewer` runs the controller with the live Foxglove view on and one viewer (a
-client in another process, bench/live.py's, subscribed to every topic and reading all);
-`--live stuck` with a client that subscribes to everything and never reads. The idle
+`--live on` runs the controller with the live Foxglove view on and no client;
+`--live viewer` with one viewer (a client in another process, bench/live.py's,
+subscribed to every topic and reading all); `--live stuck` with a client that
+subscribes to everything and never reads. The idle
 CPU target is the one without a client: a viewer of /markers makes the idle cell read
 frames at live.markers_hz for it (docs/operation.md has the figures of each).
 """
@@ -166,11 +167,11 @@ async def bare_timer_cpu(period: float, seconds: float = 3.0) -> float:
     return (time.process_time() - cpu) / (loop.time() - t0)
 
 
-LiveMode = str  # "none", "viewer", "stuck"
+LiveMode = str  # "off", "on" (no client), "viewer", "stuck"
 
 
 def with_live(cfg: Any, mode: LiveMode) -> Any:
-    if mode == "none":
+    if mode == "off":
         return cfg
     return cfg.model_copy(update={"live": cfg.live.model_copy(update={"enabled": True,
                                                                        "port": 0})})
@@ -179,13 +180,14 @@ def with_live(cfg: Any, mode: LiveMode) -> Any:
 async def attach_client(rt: CellRuntime, mode: LiveMode) -> Any:
     """The live client of `mode`, subscribed to every topic once this returns."""
     endpoints = rt.monitoring.endpoints
-    if mode == "none" or endpoints is None or endpoints.live is None:
+    if mode in ("off", "on") or endpoints is None or endpoints.live is None:
         return None
     live = endpoints.live
     client: Any
     if mode == "viewer":
         client = subprocess.Popen([sys.executable, "-c", VIEWER, str(live.port), "1e6",
-                                   str(len(schemas.TOPICS))], stdout=subprocess.DEVNULL)
+                                   str(len(schemas.TOPICS))], stdout=subprocess.DEVNULL,
+                                  stderr=subprocess.DEVNULL)  # its end: the server closes
     else:
         client = await asyncio.to_thread(stuck_client, live.port)
     async with asyncio.timeout(20):
@@ -194,7 +196,7 @@ async def attach_client(rt: CellRuntime, mode: LiveMode) -> Any:
     return client
 
 
-async def controller(cycles: int, seed: int, live_mode: LiveMode = "none") -> int:
+async def controller(cycles: int, seed: int, live_mode: LiveMode = "off") -> int:
     ctx = mp.get_context("spawn")
     here, there = ctx.Pipe()
     child = ctx.Process(target=cell_side, args=(there, cycles, seed), daemon=True)
@@ -239,7 +241,7 @@ async def controller(cycles: int, seed: int, live_mode: LiveMode = "none") -> in
           f" (sent {stats.sent}, dropped {stats.dropped}, marker frames throttled "
           f"{stats.throttled})"))
     return report(cfg.plc.poll_period, cfg.solver.measure_frames / MOCAP_HZ, cycles, result,
-                  seen, marks, floor, idle_judged=live_mode == "none")
+                  seen, marks, floor, idle_judged=live_mode in ("off", "on"))
 
 
 def report(poll: float, window: float, cycles: int, result: dict[str, Any], seen: list[float],
@@ -293,9 +295,9 @@ def main() -> int:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--cycles", type=int, default=200)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--live", choices=("none", "viewer", "stuck"), default="none",
-                        help="the live view off (none), on with one viewer reading "
-                             "everything, or on with a client that never reads")
+    parser.add_argument("--live", choices=("off", "on", "viewer", "stuck"), default="off",
+                        help="the live view off, on with no client, on with one viewer "
+                             "reading everything, or on with a client that never reads")
     args = parser.parse_args()
     return asyncio.run(controller(args.cycles, args.seed, args.live))
 

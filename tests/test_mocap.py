@@ -350,6 +350,30 @@ async def test_idle_source_counts_frames_without_decoding_them(
         assert numbers[0] > frame.frame
 
 
+async def test_latest_shows_the_newest_frame_and_keeps_the_source_lazy(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    decoded: list[bytes] = []
+    real = mocap_module.parse_jsonl_frame
+
+    def counting(line: bytes) -> tuple[int, float, np.ndarray]:
+        decoded.append(line)
+        return real(line)
+
+    monkeypatch.setattr(mocap_module, "parse_jsonl_frame", counting)
+    async with streaming() as (sim, source):
+        await until(lambda: source.latest is not None)
+        await asyncio.sleep(0.05)
+        before, shown = len(decoded), set()
+        for _ in range(20):  # a view asking 20 times a second for a second
+            frame = source.latest
+            assert frame is not None
+            assert np.array_equal(frame.markers, sim.points_for(frame.frame))
+            shown.add(frame.frame)
+            await asyncio.sleep(0.05)
+        assert len(decoded) - before <= 1.0 / mocap_module.IDLE_READ + 2, "still lazy"
+        assert len(shown) >= 2, "the newest frame moves on at each idle read"
+
+
 async def test_a_garbled_line_is_reported_while_idle_too() -> None:
     async with streaming() as (sim, source):
         await until(lambda: source.stats.received > 0)

@@ -154,6 +154,14 @@ class MocapSource(ABC):
         """Frames waiting for `next_frame`."""
         return len(self._buffer)
 
+    @property
+    def latest(self) -> MarkerFrame | None:
+        """The newest frame received if it is decoded (a lazily reading source decodes
+        its newest at every read), None else; asks for no frames, so a lazy source stays
+        lazy: for a view of the markers between windows, never for a measurement."""
+        entry = self._buffer[-1] if self._buffer else None
+        return entry if isinstance(entry, MarkerFrame) else None
+
     async def start(self) -> None:
         """Start connecting in the background; returns at once (frames follow when connected)."""
         if self._task is None:

@@ -5,8 +5,8 @@ config key) and says where each figure read at scrape time comes from; `close()`
 the recording has closed. The recorder's tap (`tap`, on its writer thread) hands the live
 view every message it writes, so the view shows what the recording holds. The metrics'
 event counts come from the journal (cellctl.runtime.journal), which sees every run,
-transition and fault. Between windows the cell reads no marker frames; `idle_markers`
-reads one at the live view's capped rate only while a client subscribes to /markers.
+transition and fault. Between windows the mocap source reads lazily; `idle_markers`
+shows the newest frame it has, while a client subscribes to /markers, and asks for none.
 """
 
 from __future__ import annotations
@@ -19,7 +19,6 @@ import structlog
 
 from cellctl.config import CellConfig
 from cellctl.contract import State
-from cellctl.faults import CellFault
 from cellctl.io.mocap import MocapSource
 from cellctl.io.plc_modbus import PlcClient
 from cellctl.io.robot import RobotClient
@@ -84,28 +83,27 @@ class Monitoring:
             self.endpoints.close()
 
     async def idle_markers(self, mocap: MocapSource, window_open: Callable[[], bool]) -> None:
-        """Between windows, while a client subscribes to /markers, one fresh frame at the
-        capped rate for the live view (never recorded); else no frame is read at all, so
-        the mocap source keeps reading lazily. A failure here is the view's, never a fault
-        of the cell: logged, and the task goes on."""
+        """Between windows, while a client subscribes to /markers, the newest frame the
+        mocap source has (`latest`: it asks for none, so the source keeps reading lazily,
+        4 times a second) at most at the capped rate, for the live view only (never
+        recorded). A failure here is the view's, never a fault of the cell: logged."""
         live = self.endpoints.live if self.endpoints is not None else None
         if live is None:
             await asyncio.Event().wait()  # a runtime task lives until stop()
             return
         period = 1.0 / self.cfg.live.markers_hz
+        shown: int | None = None  # the frame number last published
+        watched = False
         while True:
-            if window_open() or not live.wants(schemas.MARKERS):
-                await asyncio.sleep(IDLE_LOOK_PERIOD)
+            await asyncio.sleep(period if watched else IDLE_LOOK_PERIOD)
+            watched = not window_open() and live.wants(schemas.MARKERS)
+            frame = mocap.latest if watched else None
+            if frame is None or frame.frame == shown:
                 continue
+            shown = frame.frame
             try:
-                frame = (await mocap.collect(1, self.cfg.mocap.frame_timeout))[0]
-                if not window_open():  # a window opened meanwhile: its frames are the view
-                    t_ns = time.time_ns()
-                    live.publish(schemas.MARKERS, t_ns, encode(foxglove.scene_update(
-                        t_ns, IDLE_MARKERS_ENTITY, frame.markers.tolist(), "idle")))
-            except CellFault:  # no frames now: the mocap link's own path tells the cell
-                await asyncio.sleep(IDLE_LOOK_PERIOD)
+                t_ns = time.time_ns()
+                live.publish(schemas.MARKERS, t_ns, encode(foxglove.scene_update(
+                    t_ns, IDLE_MARKERS_ENTITY, frame.markers.tolist(), "idle")))
             except Exception:
                 log.exception("live_idle_markers_failed")
-                await asyncio.sleep(IDLE_LOOK_PERIOD)
-            await asyncio.sleep(period)
