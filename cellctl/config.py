@@ -408,6 +408,11 @@ class RecordingConfig(_Model):
     required: bool = True
     #: free space the log dir keeps: below it RECORDING_OK is 0, before the disk is full
     reserve_mb: Annotated[int, Field(ge=0)] = 256
+    #: a file also splits after this many chunks: the writer keeps the open file's chunk
+    #: index in memory until it closes the file, so this bounds the recorder's memory
+    split_chunks: Annotated[int, Field(ge=100)] = 20_000
+    #: record every robot line; false: PING/PONG as a /robot/link summary (debugging)
+    every_robot_line: bool = False
 
     @property
     def reserve_bytes(self) -> int:

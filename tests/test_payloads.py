@@ -20,7 +20,7 @@ TYPES: dict[str, Any] = {
     schemas.SOLUTION: payloads.Solution, schemas.CALIBRATION: payloads.CalibrationEvent,
     schemas.ROBOT_LINES: payloads.RobotLine, schemas.ROBOT_MOTION: payloads.Motion,
     schemas.FAULT: payloads.Fault, schemas.CYCLE: payloads.CycleSummary,
-    schemas.RECIPES: payloads.RecipeTable}
+    schemas.RECIPES: payloads.RecipeTable, schemas.ROBOT_LINK: payloads.RobotLink}
 
 
 def test_every_cellctl_topic_has_a_codec_and_only_the_foxglove_views_have_none() -> None:

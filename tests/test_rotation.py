@@ -21,9 +21,11 @@ from cellctl.record.rotation import (
 KB = 1000
 
 
-def files(*sizes: int) -> list[StoredFile]:
-    """Closed files, oldest first, of these sizes."""
-    return [StoredFile(Path(f"f{i}.mcap"), size, empty=size == 0) for i, size in enumerate(sizes)]
+def files(*sizes: int, nothing: tuple[int, ...] = ()) -> list[StoredFile]:
+    """Closed files, oldest first, of these sizes; those at the indexes `nothing` (and the
+    empty ones) hold no record."""
+    return [StoredFile(Path(f"f{i}.mcap"), size, holds=size > 0 and i not in nothing)
+            for i, size in enumerate(sizes)]
 
 
 def names(doomed: list[StoredFile]) -> list[str]:
@@ -78,11 +80,35 @@ def test_retention_applies_the_count_first_then_the_bytes() -> None:
     assert names(rule.doomed(closed, open_reserve=100 * KB)) == ["f0.mcap", "f1.mcap"]
 
 
-def test_today_an_empty_file_counts_like_any_other() -> None:
-    """The rule that issue 11 changes: files that hold nothing still count toward
-    keep_files, so they push out the oldest file even when it holds cycles."""
-    closed = files(100 * KB, 0, 0)
-    assert names(Retention(keep_files=3).doomed(closed, open_reserve=0)) == ["f0.mcap"]
+def test_files_that_hold_nothing_never_push_out_one_that_holds_a_cycle() -> None:
+    """Issue 11: keep_files = 3, one file with the calibration and cycles, then files a full
+    disk left behind (empty) or that hold no record: the good one stays."""
+    closed = files(100 * KB, 0, 0, 0, 5 * KB, 5 * KB, nothing=(4, 5))
+    doomed = Retention(keep_files=3).doomed(closed, open_reserve=0)
+    assert names(doomed) == ["f1.mcap", "f2.mcap", "f3.mcap", "f4.mcap"]
+
+
+def test_empty_files_always_go_and_do_not_count() -> None:
+    closed = files(10, 0, 10)
+    assert names(Retention(keep_files=3).doomed(closed, open_reserve=0)) == ["f1.mcap"]
+
+
+def test_files_that_hold_a_record_go_oldest_first_once_the_others_are_gone() -> None:
+    closed = files(10, 10, 10, 10, nothing=(2,))
+    # three must go: f2 (holds nothing), then the oldest two that hold one; oldest first
+    assert names(Retention(keep_files=2).doomed(closed, open_reserve=0)) == [
+        "f0.mcap", "f1.mcap", "f2.mcap"]
+    rule = Retention(keep_files=500, keep_bytes=25)
+    # bytes: 40 + 0 open > 25: the one that holds nothing (f2) first, then the oldest (f0)
+    assert names(rule.doomed(closed, open_reserve=0)) == ["f0.mcap", "f2.mcap"]
+
+
+def test_a_split_is_due_at_the_chunk_count() -> None:
+    rule = Rotation(split_bytes=100 * KB, split_seconds=60.0, split_chunks=100)
+    assert not rule.due(0, 0.0, cycle_open=False, chunks=99)
+    assert rule.due(0, 0.0, cycle_open=False, chunks=100)
+    assert not rule.due(0, 0.0, cycle_open=True, chunks=124)
+    assert rule.due(0, 0.0, cycle_open=True, chunks=125)
 
 
 def test_keep_files_must_be_positive() -> None:
@@ -98,6 +124,8 @@ def test_prune_deletes_the_doomed_files_and_never_the_open_one(tmp_path: Path) -
     (tmp_path / "notes.mcap").write_bytes(b"\0")  # not the recorder's: never touched
     assert [f.path for f in stored_files(tmp_path, paths[-1])] == paths[:-1]
     assert [f.empty for f in stored_files(tmp_path, None)] == [False] * 4 + [True]
+    # not MCAP files, so no summary: what they hold is unknown, and they are kept as holding
+    assert [f.holds for f in stored_files(tmp_path, None)] == [True] * 4 + [False]
     deleted = prune(tmp_path, paths[-1], Retention(keep_files=2), open_reserve=0)
     assert deleted == paths[:3]
     assert recording_files(tmp_path) == paths[3:]

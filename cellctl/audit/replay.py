@@ -185,21 +185,24 @@ def replay(paths: Sequence[Path | str], filters: Filters | None = None, *, full:
     for index, path in enumerate(map(Path, paths)):
         reader = RecordingReader(path, topics=TOPICS)
         started = False
-        for batch in reader.batches():  # a chunk at a time: a cycle's messages, mostly
-            if not started:  # metadata records precede the first message
-                assembler.start_file(_context(path, reader, problems))
-                started = True
-            for msg in batch:
-                try:
-                    ended = feed(msg)
-                except (ValueError, KeyError, TypeError) as err:
-                    problems.append(f"{path}: unreadable {msg.topic} message "
-                                    f"(log time {msg.log_time}): {err}")
-                    continue
-                if ended:
-                    take(ended)
-            if progress is not None:
-                progress(index, len(paths), len(rows) + len(pending))
+        try:
+            for batch in reader.batches():  # a chunk at a time: a cycle's messages, mostly
+                if not started:  # metadata records precede the first message
+                    assembler.start_file(_context(path, reader, problems))
+                    started = True
+                for msg in batch:
+                    try:
+                        ended = feed(msg)
+                    except (ValueError, KeyError, TypeError) as err:
+                        problems.append(f"{path}: unreadable {msg.topic} message "
+                                        f"(log time {msg.log_time}): {err}")
+                        continue
+                    if ended:
+                        take(ended)
+                if progress is not None:
+                    progress(index, len(paths), len(rows) + len(pending))
+        except OSError as err:  # one file's read error (gone, EIO): the others still replay
+            reader.report.problem(f"read failed: {err.strerror or err}")
         reports.append(reader.report)
     take(assembler.finish())
     verify_pending()

@@ -3,7 +3,8 @@
 Every cycle is solved again from its recorded frames, recipe and calibration with the
 config the cell ran with, and compared with the motion sent (1e-6 mm / deg); a faulted
 cycle must fault again with the same code. Exit 0 when everything verifies, 1 when any
-cycle does not or any data are unreadable, 2 on bad arguments.
+cycle does not or any data are unreadable (an empty or damaged file is reported by name
+and the other files are replayed all the same), 2 on bad arguments.
 """
 
 from __future__ import annotations
@@ -97,7 +98,9 @@ def run(args: argparse.Namespace) -> int:
     outputs = [output_problem("--json", args.json), output_problem("--csv", args.csv)]
     if any(outputs):
         return _error(args, [p for p in outputs if p])
-    named = [recording_problem(p) for p in args.paths if not p.is_dir()]
+    # a named file that exists but is empty or damaged is replayed like the others: the
+    # audit reports it (and fails) and every other file is still replayed
+    named = [recording_problem(p) for p in args.paths if not p.is_dir() and not p.is_file()]
     if any(named):
         return _error(args, [p for p in named if p])
     paths = expand_paths(args.paths)

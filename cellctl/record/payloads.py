@@ -97,6 +97,17 @@ class RobotLine(TypedDict):
     line: str
 
 
+class RobotLink(TypedDict):
+    """/robot/link: the robot link's keep-alive over a period, instead of every PING and PONG
+    line (unless `recording.every_robot_line`): log times in ns, the round trip in s."""
+
+    since_ns: int
+    until_ns: int
+    pings: int
+    pongs: int
+    worst_round_trip_s: float | None
+
+
 class Motion(TypedDict):
     """/robot/motion: a motion sent (`oat` for a move, null for home and stop)."""
 
@@ -363,6 +374,15 @@ def _robot_line(d: dict[str, Any]) -> RobotLine:
     return d  # type: ignore[return-value]
 
 
+_ROBOT_LINK: Spec = (("since_ns", (int,)), ("until_ns", (int,)), ("pings", (int,)),
+                    ("pongs", (int,)), ("worst_round_trip_s", (int, float, type(None))))
+
+
+def _robot_link(d: dict[str, Any]) -> RobotLink:
+    _check(d, _ROBOT_LINK)
+    return d  # type: ignore[return-value]
+
+
 _MOTION: Spec = (("cycle_id", _ID), ("kind", frozenset({"move", "home", "stop"})),
                  ("seq", (int,)))
 
@@ -420,6 +440,7 @@ MOCAP = Codec(schemas.MOCAP, _mocap)
 SOLUTION = Codec(schemas.SOLUTION, _solution)
 CALIBRATION = Codec(schemas.CALIBRATION, _calibration)
 ROBOT_LINES = Codec(schemas.ROBOT_LINES, _robot_line)
+ROBOT_LINK = Codec(schemas.ROBOT_LINK, _robot_link)
 ROBOT_MOTION = Codec(schemas.ROBOT_MOTION, _motion)
 FAULT = Codec(schemas.FAULT, _fault)
 CYCLE = Codec(schemas.CYCLE, _summary)
@@ -428,4 +449,4 @@ RECIPES = Codec(schemas.RECIPES, _recipes)
 #: the codec of every cellctl topic (the Foxglove topics have none: see the docstring)
 CODECS: dict[str, Codec[Any]] = {c.topic: c for c in (
     TRANSITION, PLC_IN, PLC_OUT, MOCAP, SOLUTION, CALIBRATION, ROBOT_LINES, ROBOT_MOTION,
-    FAULT, CYCLE, RECIPES)}
+    FAULT, CYCLE, RECIPES, ROBOT_LINK)}

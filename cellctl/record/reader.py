@@ -22,7 +22,15 @@ import zstandard
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
 from mcap.opcode import Opcode
-from mcap.records import Channel, Footer, Header, Metadata, Schema, SummaryOffset
+from mcap.records import (
+    Channel,
+    Footer,
+    Header,
+    Metadata,
+    Schema,
+    Statistics,
+    SummaryOffset,
+)
 
 from cellctl.record import schemas
 from cellctl.record.metadata import RunMetadata
@@ -158,22 +166,7 @@ class RecordingReader:
         (where they are written) does not orphan the messages of every later chunk. Only the
         schema and channel groups are read (through the summary offsets), not the indexes."""
         try:
-            stream.seek(-(_FOOTER_RECORD + 8), io.SEEK_END)
-            tail = stream.read(_FOOTER_RECORD + 8)
-            if tail[-8:] != MAGIC or tail[0] != Opcode.FOOTER:
-                return
-            footer = Footer.read(_stream(tail[9:-8]))
-            if not footer.summary_offset_start:
-                return
-            length = self.report.size - _FOOTER_RECORD - 8 - footer.summary_offset_start
-            if length <= 0:
-                return
-            stream.seek(footer.summary_offset_start)
-            offsets = stream.read(length)
-            groups: dict[int, SummaryOffset] = {}
-            for _, body in _iter_records(offsets):
-                entry = SummaryOffset.read(_stream(body))
-                groups[entry.group_opcode] = entry
+            groups = _summary_groups(stream, self.report.size)
             for opcode in (Opcode.SCHEMA, Opcode.CHANNEL):
                 group = groups.get(opcode)
                 if group is None:
@@ -184,11 +177,14 @@ class RecordingReader:
                         self._add_schema(Schema.read(_stream(body)))
                     elif op == Opcode.CHANNEL:
                         self._add_channel(Channel.read(_stream(body)))
-        except (McapError, ValueError, struct.error, OSError, IndexError):
+        except _SUMMARY_ERRORS:
             return
 
     def _records(self, stream: IO[bytes]) -> Iterator[list[RecordedMessage]]:
         report = self.report
+        if report.size == 0:
+            report.problem("empty (0 bytes): nothing was ever written to it")
+            return
         if stream.read(8) != MAGIC:
             report.problem("not an MCAP file (bad magic at offset 0)")
             return
@@ -428,6 +424,56 @@ class _Window:
         if crc and zlib.crc32(data) != crc:
             raise ValueError("chunk CRC mismatch: its content changed")
         return data
+
+
+_SUMMARY_ERRORS = (McapError, ValueError, struct.error, OSError, IndexError)
+
+
+def _summary_groups(stream: IO[bytes], size: int) -> dict[int, SummaryOffset]:
+    """The summary's groups by opcode, from the footer's summary offsets: empty when the file
+    has no footer (cut by a crash) or no offsets. Raises the _SUMMARY_ERRORS."""
+    stream.seek(-(_FOOTER_RECORD + 8), io.SEEK_END)
+    tail = stream.read(_FOOTER_RECORD + 8)
+    if tail[-8:] != MAGIC or tail[0] != Opcode.FOOTER:
+        return {}
+    footer = Footer.read(_stream(tail[9:-8]))
+    length = size - _FOOTER_RECORD - 8 - footer.summary_offset_start
+    if not footer.summary_offset_start or length <= 0:
+        return {}
+    stream.seek(footer.summary_offset_start)
+    groups: dict[int, SummaryOffset] = {}
+    for _, body in _iter_records(stream.read(length)):
+        entry = SummaryOffset.read(_stream(body))
+        groups[entry.group_opcode] = entry
+    return groups
+
+
+def message_counts(path: Path) -> dict[str, int] | None:
+    """Messages per topic of a closed recording, from its summary's statistics and channels
+    (a few small reads near the end, not the file); None when the file has no summary (cut
+    by a crash or a write failure, or not an MCAP file): what it holds is unknown."""
+    try:
+        with open(path, "rb") as stream:
+            groups = _summary_groups(stream, stream.seek(0, io.SEEK_END))
+            if Opcode.STATISTICS not in groups or Opcode.CHANNEL not in groups:
+                return None
+            topics: dict[int, str] = {}
+            per_channel: dict[int, int] = {}
+            for opcode in (Opcode.CHANNEL, Opcode.STATISTICS):
+                group = groups[opcode]
+                stream.seek(group.group_start)
+                for op, body in _iter_records(stream.read(group.group_length)):
+                    if op == Opcode.CHANNEL:
+                        channel = Channel.read(_stream(body))
+                        topics[channel.id] = channel.topic
+                    elif op == Opcode.STATISTICS:
+                        per_channel = Statistics.read(_stream(body)).channel_message_counts
+    except _SUMMARY_ERRORS:
+        return None
+    counts: Counter[str] = Counter()
+    for channel_id, count in per_channel.items():
+        counts[topics.get(channel_id, f"#{channel_id}")] += count
+    return dict(counts)
 
 
 def _iter_records(data: bytes) -> Iterator[tuple[int, bytes]]:

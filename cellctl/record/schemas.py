@@ -22,6 +22,7 @@ MOCAP = "/mocap/frames"
 SOLUTION = "/solver/solution"
 CALIBRATION = "/calibration"
 ROBOT_LINES = "/robot/lines"
+ROBOT_LINK = "/robot/link"
 ROBOT_MOTION = "/robot/motion"
 FAULT = "/cell/fault"
 CYCLE = "/cell/cycle"
@@ -262,6 +263,16 @@ TOPICS: tuple[Topic, ...] = (
                              "description": "CellConfig.recipes_json(), hashed by recipes_sha256"},
         },
         required=("cycle_id", "recipes_sha256", "previous_sha256", "source", "recipes_json"))),
+    Topic(ROBOT_LINK, "cellctl.RobotLink", _obj(
+        {
+            "since_ns": _INT,
+            "until_ns": _INT,
+            "pings": {"type": "integer", "minimum": 0, "description": "PING lines sent"},
+            "pongs": {"type": "integer", "minimum": 0, "description": "PONG lines received"},
+            "worst_round_trip_s": {"type": ["number", "null"],
+                                   "description": "slowest PING -> PONG; null: none answered"},
+        },
+        required=("since_ns", "until_ns", "pings", "pongs", "worst_round_trip_s"))),
     Topic(LOG, "foxglove.Log", LOG_SCHEMA),
     Topic(TF, "foxglove.FrameTransforms", FRAME_TRANSFORMS),
     Topic(MARKERS, "foxglove.SceneUpdate", SCENE_UPDATE),

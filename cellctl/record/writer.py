@@ -10,6 +10,14 @@ flush tick and the next event wakes it), encodes each message through its topic'
 messages, finishes a zstd chunk at every cycle end and at least every
 `flush_seconds` (fsync at cycle ends), and splits files and deletes old ones as the
 rules of cellctl.record.rotation say.
+
+A file that cannot be opened is removed (a full disk leaves no empty files); one whose
+write fails is cut back to its last whole chunk (the tolerant reader reads it as a cut
+file), or removed when it held no cycle, calibration or fault. The writer retries the
+open at its flush tick, with a back-off, so the record (and RECORDING_OK) comes back
+when the space does, events or not. The robot link's PING/PONG lines become one
+/robot/link summary per `link_summary_seconds` (the writer thread counts them: the
+control path queues a line as before), unless `every_robot_line` asks for each line.
 """
 
 from __future__ import annotations
@@ -36,6 +44,7 @@ import structlog
 from mcap.writer import CompressionType, Writer
 
 from cellctl import __version__
+from cellctl.io.backoff import Backoff
 from cellctl.record import foxglove, payloads, schemas
 from cellctl.record.metadata import RunMetadata
 from cellctl.record.payloads import (
@@ -49,19 +58,22 @@ from cellctl.record.payloads import (
     PlcValues,
     RecipeTable,
     RobotLine,
+    RobotLink,
     Solution,
     Transition,
     Window,
     encode,
     oat_dict,
 )
-from cellctl.record.rotation import Retention, Rotation, file_name, prune
+from cellctl.record.rotation import HOLDING_TOPICS, Retention, Rotation, file_name, prune
 from cellctl.transform import Oat
 
 log = structlog.get_logger()
 
 MiB = 1024 * 1024
-_RETRY_OPEN_SECONDS = 5.0
+#: the open retried after a failure: doubling from the first to the last delay (s)
+_RETRY_OPEN_SECONDS = (1.0, 8.0)
+_KEEPALIVE = ("PING ", "PONG ")
 _DROP_LOG_SECONDS = 5.0
 #: the writer takes the queue at most this often, so that a stream of frames does not wake
 #: it once per frame (CPU) and each wake-up has a batch to do; a cycle end, `drain` and
@@ -89,7 +101,7 @@ class RecorderState(StrEnum):
 
     OK = "ok"  #: writing, and the free space is above the reserve
     LOW_SPACE = "low_space"  #: writing, but the free space is below `reserve_bytes`
-    FAILED = "failed"  #: the last write or open failed; the writer retries with the next event
+    FAILED = "failed"  #: the last write or open failed; the writer retries at its flush tick
 
 
 @dataclass(frozen=True, slots=True)
@@ -119,6 +131,9 @@ class _File:
 
     def __init__(self, path: Path, metadata: dict[str, str], chunk_bytes: int) -> None:
         self.path = path
+        self.chunks = 0  #: chunks finished: the MCAP writer keeps an index entry for each
+        self.written_end = 0  #: where the last finished chunk ends (a cut after a failure)
+        self.holds = False  #: a cycle summary, calibration or fault was added
         self.stream: IO[bytes] = open(path, "xb")  # noqa: SIM115 - closed in close()
         try:
             self.writer = Writer(self.stream, chunk_size=chunk_bytes,
@@ -141,7 +156,7 @@ class _File:
                 t_ns, "info", f"recording opened: {path.name}", "cellctl.record")))
             self.flush(fsync=True)
         except BaseException:
-            self.stream.close()
+            self.discard()  # a failed open leaves no file behind (a full disk: no debris)
             raise
         self.opened = time.monotonic()
 
@@ -151,13 +166,37 @@ class _File:
         self.writer.add_message(channel, log_time=t_ns, data=data, publish_time=t_ns,
                                 sequence=self.sequence[channel])
         self.dirty = True
+        if topic in HOLDING_TOPICS:
+            self.holds = True
 
     def flush(self, fsync: bool) -> None:
         """Finish the chunk in progress so a reader (or a crash) sees it."""
+        if self.dirty:
+            self.chunks += 1
         self.writer.flush()
         if fsync:
             os.fsync(self.stream.fileno())
         self.dirty = False
+        self.written_end = self.stream.tell()
+
+    def discard(self) -> None:
+        """After a failure: close without writing more, and remove the file."""
+        with contextlib.suppress(OSError):
+            self.stream.close()  # its buffer may fail to flush again: the file goes anyway
+        with contextlib.suppress(OSError):
+            self.path.unlink()
+
+    def abandon(self) -> None:
+        """After a write failure: close, and cut the file back to its last whole chunk (it
+        reads as a file cut by a crash: everything before the failure), or remove it when
+        it held nothing worth keeping."""
+        if not self.holds:
+            self.discard()
+            return
+        with contextlib.suppress(OSError):
+            self.stream.close()
+        with contextlib.suppress(OSError):
+            os.truncate(self.path, self.written_end)
 
     def size(self) -> int:
         return self.stream.tell()
@@ -186,14 +225,17 @@ class Recorder:
         queue_size: int = 10_000,
         flush_seconds: float = 1.0,
         chunk_bytes: int = 1 * MiB,
+        split_chunks: int = 20_000,
         markers_hz: float = 20.0,
         reserve_bytes: int = 0,
+        every_robot_line: bool = False,
+        link_summary_seconds: float = 60.0,
     ) -> None:
         if queue_size < 1:
             raise ValueError("queue_size must be positive")
         self._log_dir = Path(log_dir)
         self._metadata = metadata
-        self._rotation = Rotation(split_bytes, split_seconds)
+        self._rotation = Rotation(split_bytes, split_seconds, split_chunks)
         self._retention = Retention(retention_files, retention_bytes)
         self._flush_seconds = flush_seconds
         self._chunk_bytes = chunk_bytes
@@ -225,7 +267,10 @@ class Recorder:
         self._file_index = 0
         self._open_cycle: str | None = None
         self._retry_open = 0.0
+        self._open_backoff = Backoff(*_RETRY_OPEN_SECONDS)
         self._drops_reported = 0
+        self._every_robot_line = every_robot_line
+        self._link = _LinkTally(int(link_summary_seconds * 1e9))
 
     @property
     def health(self) -> RecorderHealth:
@@ -459,6 +504,10 @@ class Recorder:
                   payload: Mapping[str, Any]) -> Iterator[tuple[str, bytes]]:
         """The message(s) an event becomes: itself (through its topic's codec) plus derived
         Foxglove views."""
+        if topic == schemas.ROBOT_LINES and not self._every_robot_line and \
+                payload["line"].startswith(_KEEPALIVE):
+            self._link.take(payload["direction"], payload["line"], t_ns)
+            return
         if topic == schemas.LOG:
             text = " ".join([payload["event"], *(f"{k}={encode(v).decode()}"
                                                  for k, v in payload["fields"].items())])
@@ -491,7 +540,10 @@ class Recorder:
 
     def _tick(self, now: float) -> None:
         try:
+            if self._file is None and not self._reopen():
+                return
             self._report_drops()
+            self._write_link_summary(time.time_ns())
             if self._file is not None and self._file.dirty:
                 self._file.flush(fsync=False)
             self._maybe_split(now)
@@ -535,10 +587,18 @@ class Recorder:
             self.stats.written += 1
             self._drops_reported = dropped
 
+    def _write_link_summary(self, t_ns: int, *, due_only: bool = True) -> None:
+        """The robot link's summary for the period, when one is due (or at a close)."""
+        summary = self._link.summary(t_ns, due_only=due_only)
+        if summary is not None and self._file is not None:
+            self._file.add(schemas.ROBOT_LINK, t_ns, payloads.ROBOT_LINK.encode(summary))
+            self.stats.written += 1
+
     def _maybe_split(self, now: float) -> None:
         f = self._file
         if f is not None and self._rotation.due(f.size(), now - f.opened,
-                                                cycle_open=self._open_cycle is not None):
+                                                cycle_open=self._open_cycle is not None,
+                                                chunks=f.chunks):
             self._close_file()
             self._open_file()
 
@@ -558,6 +618,7 @@ class Recorder:
         self.path = path
         self.stats.files += 1
         self.stats.written += 1  # the "recording opened" line
+        self._open_backoff.reset()
         self._health = RecorderHealth(failures=self._health.failures)
         self._check_space()
         _fsync_dir(self._log_dir)
@@ -572,14 +633,17 @@ class Recorder:
         prune(self._log_dir, path, self._retention, open_reserve=self._rotation.split_bytes)
 
     def _close_file(self) -> None:
-        f, self._file = self._file, None
-        if f is None:
+        if self._file is None:
             return
+        with contextlib.suppress(OSError):
+            self._write_link_summary(time.time_ns(), due_only=False)
+        f, self._file = self._file, None
         try:
             f.close()
-        except OSError as err:
+        except OSError as err:  # a footer half written: cut back to the last whole chunk
             self.stats.errors += 1
             log.error("recording_finish_failed", path=str(f.path), error=str(err))
+            f.abandon()
 
     def _reopen(self) -> bool:
         if time.monotonic() < self._retry_open:
@@ -587,11 +651,12 @@ class Recorder:
         try:
             self._open_file()
         except OSError as err:
-            self._retry_open = time.monotonic() + _RETRY_OPEN_SECONDS
+            delay = self._open_backoff.next_delay()
+            self._retry_open = time.monotonic() + delay
             self.stats.errors += 1
             self._set_failed(err)
             log.error("recording_open_failed", log_dir=str(self._log_dir),
-                      error=str(err))
+                      error=str(err), retry_in_s=delay)
             return False
         return True
 
@@ -602,9 +667,49 @@ class Recorder:
                   error=str(err))
         f, self._file = self._file, None
         if f is not None:
-            with contextlib.suppress(OSError):
-                f.stream.close()
-        self._retry_open = time.monotonic() + _RETRY_OPEN_SECONDS
+            f.abandon()
+        self._retry_open = time.monotonic() + self._open_backoff.next_delay()
+
+
+class _LinkTally:
+    """The robot link's PING/PONG lines over a period (writer thread only): how many, and
+    the slowest round trip (a PONG matched to its PING by the sequence number)."""
+
+    _OUTSTANDING = 64  #: PINGs awaiting their PONG that are remembered (a dead link: no more)
+
+    def __init__(self, period_ns: int) -> None:
+        self.period_ns = period_ns
+        self.since_ns: int | None = None
+        self.pings = self.pongs = 0
+        self.worst_ns: int | None = None
+        self.sent: dict[str, int] = {}  #: PING sequence -> log time
+
+    def take(self, direction: Direction, line: str, t_ns: int) -> None:
+        if self.since_ns is None:
+            self.since_ns = t_ns
+        seq = line[5:]
+        if direction == "tx":
+            self.pings += 1
+            if len(self.sent) >= self._OUTSTANDING:
+                del self.sent[next(iter(self.sent))]
+            self.sent[seq] = t_ns
+            return
+        self.pongs += 1
+        sent = self.sent.pop(seq, None)
+        if sent is not None and (self.worst_ns is None or t_ns - sent > self.worst_ns):
+            self.worst_ns = t_ns - sent
+
+    def summary(self, t_ns: int, *, due_only: bool) -> RobotLink | None:
+        """The period's summary and a new period, if it is over (or `due_only` is False);
+        None when no line came or the period runs on."""
+        since = self.since_ns
+        if since is None or (due_only and t_ns - since < self.period_ns):
+            return None
+        summary: RobotLink = {
+            "since_ns": since, "until_ns": t_ns, "pings": self.pings, "pongs": self.pongs,
+            "worst_round_trip_s": None if self.worst_ns is None else self.worst_ns / 1e9}
+        self.since_ns, self.pings, self.pongs, self.worst_ns = None, 0, 0, None
+        return summary
 
 
 def _with_calibration(metadata: RunMetadata, calibration: dict[str, Any] | None) -> RunMetadata:

@@ -166,8 +166,9 @@ class CellRuntime:
                 cfg.config_text, recipes_json=cfg.recipes_json(),
                 calibration=None if calibration is None else calibration.to_dict()),
             split_bytes=rec.split_bytes, split_seconds=rec.split_hours * 3600.0,
-            retention_files=rec.keep_files, retention_bytes=rec.keep_bytes,
-            reserve_bytes=rec.reserve_bytes)
+            split_chunks=rec.split_chunks, retention_files=rec.keep_files,
+            retention_bytes=rec.keep_bytes, reserve_bytes=rec.reserve_bytes,
+            every_robot_line=rec.every_robot_line)
         self.journal = CycleJournal(self.recorder, IdSequence(state_dir / SEQUENCE_FILE))
         self.machine = CellMachine(recipes=frozenset(cfg.recipes),
                                    calibrated=calibration is not None, safety=self.plc.safety,
