@@ -410,7 +410,7 @@ class RecordingConfig(_Model):
     reserve_mb: Annotated[int, Field(ge=0)] = 256
     #: a file also splits after this many chunks: the writer keeps the open file's chunk
     #: index in memory until it closes the file, so this bounds the recorder's memory
-    split_chunks: Annotated[int, Field(ge=100)] = 20_000
+    split_chunks: Annotated[int, Field(ge=100)] = 2000
     #: record every robot line; false: PING/PONG as a /robot/link summary (debugging)
     every_robot_line: bool = False
 

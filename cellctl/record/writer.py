@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import errno
 import math
 import os
 import shutil
@@ -225,7 +226,7 @@ class Recorder:
         queue_size: int = 10_000,
         flush_seconds: float = 1.0,
         chunk_bytes: int = 1 * MiB,
-        split_chunks: int = 20_000,
+        split_chunks: int = 2000,
         markers_hz: float = 20.0,
         reserve_bytes: int = 0,
         every_robot_line: bool = False,
@@ -506,6 +507,10 @@ class Recorder:
         Foxglove views."""
         if topic == schemas.ROBOT_LINES and not self._every_robot_line and \
                 payload["line"].startswith(_KEEPALIVE):
+            # a period is over at a line's log time (or, the link silent, at a flush tick)
+            summary = self._link.summary(t_ns, due_only=True)
+            if summary is not None:
+                yield schemas.ROBOT_LINK, payloads.ROBOT_LINK.encode(summary)
             self._link.take(payload["direction"], payload["line"], t_ns)
             return
         if topic == schemas.LOG:
@@ -553,23 +558,35 @@ class Recorder:
             self._write_failed(err)
 
     def _check_space(self) -> None:
-        """OK or LOW_SPACE from the free space of the log dir (a file is open: it writes)."""
+        """OK or LOW_SPACE from the free space of the log dir (a file is open: it writes);
+        FAILED when not a byte is free. An idle cell writes little (the link summary once a
+        minute), so the free space, not the next write, says that a full disk cannot take
+        the next cycle's record, even with no reserve."""
         state, reason = RecorderState.OK, ""
-        if self._reserve_bytes > 0:
-            try:
-                free = shutil.disk_usage(self._log_dir).free
-            except OSError as err:
-                free, reason = 0, f"free space unknown: {err}"
-            if free < self._reserve_bytes:
-                state = RecorderState.LOW_SPACE
-                reason = reason or (f"{free / MiB:.1f} MB free in {self._log_dir}, below the "
-                                    f"reserve of {self._reserve_bytes / MiB:.0f} MB")
-        if state is not self._health.state or reason != self._health.reason:
-            if state is RecorderState.LOW_SPACE and self._health.state is not state:
+        free: int | None
+        try:
+            free = shutil.disk_usage(self._log_dir).free
+        except OSError as err:
+            free, reason = None, f"free space unknown: {err}"
+        if free == 0:
+            state = RecorderState.FAILED
+            reason = f"OSError: [Errno {errno.ENOSPC}] No space left on device: {self._log_dir}"
+        elif self._reserve_bytes > 0 and (free is None or free < self._reserve_bytes):
+            state = RecorderState.LOW_SPACE
+            reason = reason or (f"{(free or 0) / MiB:.1f} MB free in {self._log_dir}, below "
+                                f"the reserve of {self._reserve_bytes / MiB:.0f} MB")
+        else:
+            reason = ""
+        was = self._health.state
+        if state is not was or reason != self._health.reason:
+            if state is RecorderState.FAILED and was is not state:
+                log.error("recording_disk_full", log_dir=str(self._log_dir))
+            elif state is RecorderState.LOW_SPACE and was is not state:
                 log.warning("recording_space_low", reason=reason)
-            elif self._health.state is RecorderState.LOW_SPACE and state is RecorderState.OK:
+            elif was is not RecorderState.OK and state is RecorderState.OK:
                 log.info("recording_space_recovered", log_dir=str(self._log_dir))
-            self._health = RecorderHealth(state, reason, self._health.failures)
+            failed = state is RecorderState.FAILED and was is not state
+            self._health = RecorderHealth(state, reason, self._health.failures + failed)
 
     def _set_failed(self, err: OSError) -> None:
         self._health = RecorderHealth(RecorderState.FAILED, f"{type(err).__name__}: {err}",
