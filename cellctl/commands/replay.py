@@ -98,10 +98,14 @@ def run(args: argparse.Namespace) -> int:
     outputs = [output_problem("--json", args.json), output_problem("--csv", args.csv)]
     if any(outputs):
         return _error(args, [p for p in outputs if p])
-    # a named file that exists but is empty or damaged is replayed like the others: the
-    # audit reports it (and fails) and every other file is still replayed
-    named = [recording_problem(p) for p in args.paths if not p.is_dir() and not p.is_file()]
-    if any(named):
+    missing = [recording_problem(p) for p in args.paths if not p.is_dir() and not p.is_file()]
+    if any(missing):
+        return _error(args, [p for p in missing if p])
+    # an empty or non-MCAP file among others is replayed with them: the audit names it (and
+    # fails) and every other file is still replayed; only when nothing else is given is it
+    # a bad argument
+    named = [recording_problem(p) for p in args.paths if p.is_file()]
+    if named and all(named) and not any(p.is_dir() for p in args.paths):
         return _error(args, [p for p in named if p])
     paths = expand_paths(args.paths)
     if not paths:
