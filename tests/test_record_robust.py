@@ -226,3 +226,19 @@ def test_files_split_at_the_chunk_count(tmp_path: Path) -> None:
     assert len(files) >= 3
     result = replay(files)
     assert len(result.rows) == 9 and result.ok, totals(result)
+
+
+def test_a_period_ends_at_the_log_time_of_a_line_after_it(tmp_path: Path) -> None:
+    """150 s of keep-alive (log times) every 0.5 s: a summary at 60 s, at 120 s, and the
+    rest at the close; every PING counted once."""
+    t0 = 2_000_000_000_000
+    with Recorder(tmp_path, metadata()) as recorder:
+        for seq in range(300):
+            t = t0 + seq * 500_000_000
+            recorder.robot_line(None, "tx", f"PING {seq}", t_ns=t)
+            recorder.robot_line(None, "rx", f"PONG {seq}", t_ns=t + 3_000_000)
+    assert recorder.path is not None
+    links = [m.json() for m in RecordingReader(recorder.path, topics={schemas.ROBOT_LINK})]
+    assert [link["pings"] for link in links] == [120, 120, 60]
+    assert [link["since_ns"] - t0 for link in links[:2]] == [0, 60 * 10**9]
+    assert all(link["worst_round_trip_s"] == pytest.approx(0.003) for link in links)
