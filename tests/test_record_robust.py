@@ -242,3 +242,29 @@ def test_a_period_ends_at_the_log_time_of_a_line_after_it(tmp_path: Path) -> Non
     assert [link["pings"] for link in links] == [120, 120, 60]
     assert [link["since_ns"] - t0 for link in links[:2]] == [0, 60 * 10**9]
     assert all(link["worst_round_trip_s"] == pytest.approx(0.003) for link in links)
+
+
+def test_the_first_open_deletes_the_debris_and_keeps_the_file_with_the_record(
+        tmp_path: Path) -> None:
+    """What an older recorder left after 25 s of full disk (keep_files = 3): the file with
+    the calibration and cycles, then empty files and a file that holds no record."""
+    with Recorder(tmp_path, metadata()) as recorder:
+        cell = SyntheticCell(recorder, example_config())
+        cell.calibrate()
+        for code in (101, 102, 103, 101, 102):
+            cell.cycle(code, "ok")
+    good = recorder.path
+    assert good is not None
+    time.sleep(0.01)
+    with Recorder(tmp_path, metadata()) as idle:
+        idle.plc("out", {"state": 2})
+    empties = [tmp_path / f"cellctl-2999010{i}T000000.000Z.mcap" for i in range(1, 6)]
+    for path in empties:
+        path.write_bytes(b"")
+    with Recorder(tmp_path, metadata(), retention_files=3) as recorder:
+        pass
+    assert recording_files(tmp_path) == sorted([good, idle.path, recorder.path])
+    with Recorder(tmp_path, metadata(), retention_files=2) as last:
+        pass
+    # the one being written and the oldest, with the record: the two that hold none went
+    assert recording_files(tmp_path) == sorted([good, last.path])

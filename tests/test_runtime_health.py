@@ -128,7 +128,7 @@ async def recording_down(cell: SimCell) -> None:
 
 
 async def recording_up(cell: SimCell) -> None:
-    """Free space back: the writer opens a new file at its next retry (5 s) and says OK."""
+    """Free space back: the writer opens a new file at its next retry (<= 8 s) and says OK."""
     await cell.operator.until(lambda b: bool(b.status & StatusBit.RECORDING_OK),
                               "RECORDING_OK back", timeout=15.0)
 
@@ -154,7 +154,7 @@ async def test_a_full_disk_drops_recording_ok_and_ready_and_start_is_refused_wit
     await cell.operator.calibrate()
     block = await cell.operator.until(lambda b: bool(b.status & StatusBit.READY), "READY")
     assert block.status & LINKS == LINKS
-    fill(disk)  # the next flush (PINGs are recorded) meets a full file system
+    fill(disk)  # the flush tick finds no byte free (or the next write meets the full disk)
     block = await cell.operator.until(lambda b: not b.status & StatusBit.RECORDING_OK,
                                       "RECORDING_OK drops")
     assert block.state == State.Calibrated and not block.status & StatusBit.READY
