@@ -119,7 +119,9 @@ def test_an_intact_log_dir_audits_ok_with_its_signatures_checked(logs: tuple[Pat
     log_dir, public = logs
     result = replay(recording_files(log_dir), public_key=load_public_key(public))
     assert result.ok, chain_text(result)
-    assert result.chain.links == 6
+    # the cycles' summaries, and in each file a tail link sealing the robot link summary
+    # written at its close (after its last cycle)
+    assert result.chain.links == 8
     assert "signatures checked" in result.chain.signature
     assert {r.chain for r in result.rows} == {"ok"}
     first, second = recording_files(log_dir)
@@ -325,7 +327,9 @@ def test_after_kill_9_the_next_start_continues_the_chain_and_says_so(tmp_path: P
     assert result.ok, chain_text(result)
     assert (f"resumed from the last head of {killed.name} (it did not close: a crash or power "
             "cut)") in result.chain.files[restarted.name]
-    assert result.chain.links == 3  # two cycles before the kill, one after
+    # two cycles before the kill, one after, and the tail link sealing the robot link
+    # summary written when the second run closed its file
+    assert result.chain.links == 4
 
 
 def test_a_long_stretch_without_cycles_keeps_a_head_near_the_end(tmp_path: Path) -> None:

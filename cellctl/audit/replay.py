@@ -211,30 +211,33 @@ def replay(paths: Sequence[Path | str], filters: Filters | None = None, *, full:
         reader = RecordingReader(path, topics=TOPICS | chain_audit.TOPICS)
         started = False
         trail = chain_audit.FileTrail(path, None)
-        for batch in reader.batches():  # a chunk at a time: a cycle's messages, mostly
-            if not started:  # metadata records precede the first message
-                contexts[path] = _context(path, reader, problems)
-                assembler.start_file(contexts[path])
-                trail = chain_audit.FileTrail(path, _run_record(reader))
-                started = True
-            fold = trail.fold
-            for msg in batch:
-                if msg.topic in chained:
-                    fold(msg.topic, msg.log_time, msg.data)
-                elif msg.topic == CYCLE:
-                    trail.seal(msg)
-                if msg.topic not in TOPICS:
-                    continue
-                try:
-                    ended = feed(msg)
-                except (ValueError, KeyError, TypeError) as err:
-                    problems.append(f"{path}: unreadable {msg.topic} message "
-                                    f"(log time {msg.log_time}): {err}")
-                    continue
-                if ended:
-                    take(ended)
-            if progress is not None:
-                progress(index, len(paths), len(rows) + len(pending))
+        try:
+            for batch in reader.batches():  # a chunk at a time: a cycle's messages, mostly
+                if not started:  # metadata records precede the first message
+                    contexts[path] = _context(path, reader, problems)
+                    assembler.start_file(contexts[path])
+                    trail = chain_audit.FileTrail(path, _run_record(reader))
+                    started = True
+                fold = trail.fold
+                for msg in batch:
+                    if msg.topic in chained:
+                        fold(msg.topic, msg.log_time, msg.data)
+                    elif msg.topic == CYCLE:
+                        trail.seal(msg)
+                    if msg.topic not in TOPICS:
+                        continue
+                    try:
+                        ended = feed(msg)
+                    except (ValueError, KeyError, TypeError) as err:
+                        problems.append(f"{path}: unreadable {msg.topic} message "
+                                        f"(log time {msg.log_time}): {err}")
+                        continue
+                    if ended:
+                        take(ended)
+                if progress is not None:
+                    progress(index, len(paths), len(rows) + len(pending))
+        except OSError as err:  # one file's read error (gone, EIO): the others still replay
+            reader.report.problem(f"read failed: {err.strerror or err}")
         if not started:  # no message of the audit's topics: the metadata still says what it is
             contexts[path] = _context(path, reader, problems)
         reports.append(reader.report)

@@ -3,7 +3,8 @@
 Every cycle is solved again from its recorded frames, recipe and calibration with the
 config the cell ran with, and compared with the motion sent (1e-6 mm / deg); a faulted
 cycle must fault again with the same code. Exit 0 when everything verifies, 1 when any
-cycle does not, any data are unreadable, a file is not a cellctl recording, one is a
+cycle does not, any data are unreadable (an empty or damaged file is reported by name and
+the other files are replayed all the same), a file is not a cellctl recording, one is a
 recovered copy (unless --accept-recovered), or the hash chain is broken (a cycle or file
 deleted, reordered or edited; a head signature that does not verify with --public-key),
 2 on bad arguments (docs/audits.md).
@@ -107,8 +108,14 @@ def run(args: argparse.Namespace) -> int:
     outputs = [output_problem("--json", args.json), output_problem("--csv", args.csv)]
     if any(outputs):
         return _error(args, [p for p in outputs if p])
-    named = [recording_problem(p) for p in args.paths if not p.is_dir()]
-    if any(named):
+    missing = [recording_problem(p) for p in args.paths if not p.is_dir() and not p.is_file()]
+    if any(missing):
+        return _error(args, [p for p in missing if p])
+    # an empty or non-MCAP file among others is replayed with them: the audit names it (and
+    # fails) and every other file is still replayed; only when nothing else is given is it
+    # a bad argument
+    named = [recording_problem(p) for p in args.paths if p.is_file()]
+    if named and all(named) and not any(p.is_dir() for p in args.paths):
         return _error(args, [p for p in named if p])
     public_key = None
     if args.public_key is not None:

@@ -29,7 +29,8 @@ GENESIS = "0" * 64
 #: the Foxglove views are derived from these and /log is prose: neither is chained
 CHAINED_TOPICS = frozenset({schemas.TRANSITION, schemas.PLC_IN, schemas.PLC_OUT, schemas.MOCAP,
                             schemas.SOLUTION, schemas.CALIBRATION, schemas.ROBOT_LINES,
-                            schemas.ROBOT_MOTION, schemas.FAULT, schemas.RECIPES})
+                            schemas.ROBOT_MOTION, schemas.ROBOT_LINK, schemas.FAULT,
+                            schemas.RECIPES})
 CHAIN_FIELD = "chain"
 _DOMAIN = b"cellctl.chain.v1\n"
 
@@ -207,7 +208,9 @@ def read_tail(file: str, record: Mapping[str, str], digest: Digest) -> Link:
     folded, _count = digest.take()
     previous = record.get("previous", "")
     try:
-        recomputed = link_hash("tail", previous, folded, canonical({"file": file}))
+        # hashed under the name the file was written with (`file` for older records)
+        written_as = record.get("file", file)
+        recomputed = link_hash("tail", previous, folded, canonical({"file": written_as}))
     except ValueError:
         recomputed = ""
     return Link("tail", f"the end of {file}", previous, record.get("hash", ""), recomputed,

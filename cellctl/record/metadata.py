@@ -28,7 +28,8 @@ FORMAT_VERSIONS: dict[int, str] = {
     1: "every file without format_version (before issue 13): the topics of docs/audits.md; "
        "solutions up to issue 10 without used_frames and with rejected frames as text",
     2: "format_version 2: typed payloads, /cell/recipes, the summary's unrecorded_cycles, "
-       "solutions with used_frames and rejected frames as {frame, reason}",
+       "solutions with used_frames and rejected frames as {frame, reason}, PING/PONG as "
+       "/robot/link summaries, the hash chain (the summary's chain field, chain metadata)",
 }
 #: the version this cellctl writes
 FORMAT_VERSION = max(FORMAT_VERSIONS)

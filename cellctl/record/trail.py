@@ -262,7 +262,8 @@ class Trail:
         tail = seal_tail(file, self.head, self._digest)
         self.head = tail["hash"]
         self._links += 1
-        return {k: str(v) for k, v in tail.items()}
+        # the name it was written under: a copy or a renamed file still checks
+        return {"file": file, **{k: str(v) for k, v in tail.items()}}
 
     @property
     def unsigned(self) -> bool:

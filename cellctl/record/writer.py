@@ -10,12 +10,21 @@ flush tick and the next event wakes it), encodes each message through its topic'
 messages, finishes a zstd chunk at every cycle end and at least every
 `flush_seconds` (fsync at cycle ends), and splits files and deletes old ones as the
 rules of cellctl.record.rotation say.
+
+A file that cannot be opened is removed (a full disk leaves no empty files); one whose
+write fails is cut back to its last whole chunk (the tolerant reader reads it as a cut
+file), or removed when it held no cycle, calibration or fault. The writer retries the
+open at its flush tick, with a back-off, so the record (and RECORDING_OK) comes back
+when the space does, events or not. The robot link's PING/PONG lines become one
+/robot/link summary per `link_summary_seconds` (the writer thread counts them: the
+control path queues a line as before), unless `every_robot_line` asks for each line.
 """
 
 from __future__ import annotations
 
 import contextlib
 import dataclasses
+import errno
 import math
 import os
 import shutil
@@ -36,6 +45,7 @@ import structlog
 from mcap.writer import CompressionType, Writer
 
 from cellctl import __version__
+from cellctl.io.backoff import Backoff
 from cellctl.record import foxglove, payloads, schemas
 from cellctl.record.chain import PrunedFile
 from cellctl.record.metadata import RunMetadata
@@ -50,13 +60,21 @@ from cellctl.record.payloads import (
     PlcValues,
     RecipeTable,
     RobotLine,
+    RobotLink,
     Solution,
     Transition,
     Window,
     encode,
     oat_dict,
 )
-from cellctl.record.rotation import Retention, Rotation, file_name, prune, recording_files
+from cellctl.record.rotation import (
+    HOLDING_TOPICS,
+    Retention,
+    Rotation,
+    file_name,
+    prune,
+    recording_files,
+)
 from cellctl.record.trail import (
     HEAD_RECORD,
     PRUNED_RECORD,
@@ -70,7 +88,9 @@ from cellctl.transform import Oat
 log = structlog.get_logger()
 
 MiB = 1024 * 1024
-_RETRY_OPEN_SECONDS = 5.0
+#: the open retried after a failure: doubling from the first to the last delay (s)
+_RETRY_OPEN_SECONDS = (1.0, 8.0)
+_KEEPALIVE = ("PING ", "PONG ")
 _DROP_LOG_SECONDS = 5.0
 #: the writer takes the queue at most this often, so that a stream of frames does not wake
 #: it once per frame (CPU) and each wake-up has a batch to do; a cycle end, `drain` and
@@ -98,7 +118,7 @@ class RecorderState(StrEnum):
 
     OK = "ok"  #: writing, and the free space is above the reserve
     LOW_SPACE = "low_space"  #: writing, but the free space is below `reserve_bytes`
-    FAILED = "failed"  #: the last write or open failed; the writer retries with the next event
+    FAILED = "failed"  #: the last write or open failed; the writer retries at its flush tick
 
 
 @dataclass(frozen=True, slots=True)
@@ -130,7 +150,13 @@ class _File:
                  trail: Trail) -> None:
         self.path = path
         self.trail = trail
-        self.flushed_bytes = 0  #: the file's size at its last flush
+        self.chunks = 0  #: chunks finished: the MCAP writer keeps an index entry for each
+        self.written_end = 0  #: where the last finished chunk ends (a cut after a failure)
+        self.holds = False  #: a cycle summary, calibration or fault was added
+        #: the latest log time added: a message made by the writer itself (the link summary)
+        #: is stamped no earlier, so the file's log times follow its write order, which is
+        #: the order the hash chain folds and the order a reader of a cut file sees
+        self.last_log_time = 0
         self.stream: IO[bytes] = open(path, "xb")  # noqa: SIM115 - closed in close()
         try:
             self.writer = Writer(self.stream, chunk_size=chunk_bytes,
@@ -153,7 +179,7 @@ class _File:
                 t_ns, "info", f"recording opened: {path.name}", "cellctl.record")))
             self.flush(fsync=True)
         except BaseException:
-            self.stream.close()
+            self.discard()  # a failed open leaves no file behind (a full disk: no debris)
             raise
         self.opened = time.monotonic()
 
@@ -163,15 +189,20 @@ class _File:
         self.writer.add_message(channel, log_time=t_ns, data=data, publish_time=t_ns,
                                 sequence=self.sequence[channel])
         self.dirty = True
+        self.last_log_time = max(self.last_log_time, t_ns)
+        if topic in HOLDING_TOPICS:
+            self.holds = True
 
     def flush(self, fsync: bool) -> None:
         """Finish the chunk in progress so a reader (or a crash) sees it."""
+        if self.dirty:
+            self.chunks += 1
         self.writer.flush()
         self._write_head(sign=False)
         if fsync:
             os.fsync(self.stream.fileno())
         self.dirty = False
-        self.flushed_bytes = self.stream.tell()
+        self.written_end = self.stream.tell()
 
     def _write_head(self, sign: bool) -> None:
         """The chain head after the chunk just finished (cellctl.record.trail): what a restart
@@ -183,6 +214,25 @@ class _File:
             if head["signature"]:  # at most once a second: the journal's copy of the head
                 log.info("recording_chain_signed", file=head["file"], head=head["head"],
                          links=head["links"])
+
+    def discard(self) -> None:
+        """After a failure: close without writing more, and remove the file."""
+        with contextlib.suppress(OSError):
+            self.stream.close()  # its buffer may fail to flush again: the file goes anyway
+        with contextlib.suppress(OSError):
+            self.path.unlink()
+
+    def abandon(self) -> None:
+        """After a write failure: close, and cut the file back to its last whole chunk (it
+        reads as a file cut by a crash: everything before the failure), or remove it when
+        it held nothing worth keeping."""
+        if not self.holds:
+            self.discard()
+            return
+        with contextlib.suppress(OSError):
+            self.stream.close()
+        with contextlib.suppress(OSError):
+            os.truncate(self.path, self.written_end)
 
     def size(self) -> int:
         return self.stream.tell()
@@ -197,7 +247,7 @@ class _File:
             self.writer.finish()
             self.stream.flush()
             os.fsync(self.stream.fileno())
-            self.flushed_bytes = self.stream.tell()
+            self.written_end = self.stream.tell()
         finally:
             self.stream.close()
 
@@ -217,16 +267,19 @@ class Recorder:
         queue_size: int = 10_000,
         flush_seconds: float = 1.0,
         chunk_bytes: int = 1 * MiB,
+        split_chunks: int = 2000,
         markers_hz: float = 20.0,
         reserve_bytes: int = 0,
         signing_key: Path | None = None,
         on_message: Callable[[str, int, bytes], None] | None = None,
+        every_robot_line: bool = False,
+        link_summary_seconds: float = 60.0,
     ) -> None:
         if queue_size < 1:
             raise ValueError("queue_size must be positive")
         self._log_dir = Path(log_dir)
         self._metadata = metadata
-        self._rotation = Rotation(split_bytes, split_seconds)
+        self._rotation = Rotation(split_bytes, split_seconds, split_chunks)
         self._retention = Retention(retention_files, retention_bytes)
         self._flush_seconds = flush_seconds
         self._chunk_bytes = chunk_bytes
@@ -266,7 +319,10 @@ class Recorder:
         self._file_index = 0
         self._open_cycle: str | None = None
         self._retry_open = 0.0
+        self._open_backoff = Backoff(*_RETRY_OPEN_SECONDS)
         self._drops_reported = 0
+        self._every_robot_line = every_robot_line
+        self._link = _LinkTally(int(link_summary_seconds * 1e9))
 
     @property
     def health(self) -> RecorderHealth:
@@ -283,7 +339,7 @@ class Recorder:
         """Bytes in the recording files of this run, as of the last flush (at most a
         second old): the closed files and the open one."""
         f = self._file
-        return self._closed_bytes + (f.flushed_bytes if f is not None else 0)
+        return self._closed_bytes + (f.written_end if f is not None else 0)
 
     # -- life cycle ------------------------------------------------------------------------
 
@@ -498,6 +554,8 @@ class Recorder:
                 payload["event"].set()
                 return
             messages = list(self._messages(topic, t_ns, payload))
+            if not messages:  # a PING/PONG counted into the link summary
+                return
             cycle_id = payload.get("cycle_id")
             if cycle_id is not None:
                 self._open_cycle = cycle_id
@@ -506,7 +564,8 @@ class Recorder:
                     self.stats.dropped += 1
                 return
             assert self._file is not None
-            messages[0] = (topic, self._trail.chain(topic, t_ns, messages[0][1]))
+            first, data = messages[0]  # the event itself (or the link summary a PING closed)
+            messages[0] = (first, self._trail.chain(first, t_ns, data))
             for name, data in messages:
                 self._file.add(name, t_ns, data)
             self.stats.written += len(messages)
@@ -520,6 +579,14 @@ class Recorder:
                   payload: Mapping[str, Any]) -> Iterator[tuple[str, bytes]]:
         """The message(s) an event becomes: itself (through its topic's codec) plus derived
         Foxglove views."""
+        if topic == schemas.ROBOT_LINES and not self._every_robot_line and \
+                payload["line"].startswith(_KEEPALIVE):
+            # a period is over at a line's log time (or, the link silent, at a flush tick)
+            summary = self._link.summary(t_ns, due_only=True)
+            if summary is not None:
+                yield schemas.ROBOT_LINK, payloads.ROBOT_LINK.encode(summary)
+            self._link.take(payload["direction"], payload["line"], t_ns)
+            return
         if topic == schemas.LOG:
             text = " ".join([payload["event"], *(f"{k}={encode(v).decode()}"
                                                  for k, v in payload["fields"].items())])
@@ -552,7 +619,10 @@ class Recorder:
 
     def _tick(self, now: float) -> None:
         try:
+            if self._file is None and not self._reopen():
+                return
             self._report_drops()
+            self._write_link_summary(time.time_ns())
             if self._file is not None and (self._file.dirty or self._trail.unsigned):
                 self._file.flush(fsync=False)
             self._maybe_split(now)
@@ -562,23 +632,35 @@ class Recorder:
             self._write_failed(err)
 
     def _check_space(self) -> None:
-        """OK or LOW_SPACE from the free space of the log dir (a file is open: it writes)."""
+        """OK or LOW_SPACE from the free space of the log dir (a file is open: it writes);
+        FAILED when not a byte is free. An idle cell writes little (the link summary once a
+        minute), so the free space, not the next write, says that a full disk cannot take
+        the next cycle's record, even with no reserve."""
         state, reason = RecorderState.OK, ""
-        if self._reserve_bytes > 0:
-            try:
-                free = shutil.disk_usage(self._log_dir).free
-            except OSError as err:
-                free, reason = 0, f"free space unknown: {err}"
-            if free < self._reserve_bytes:
-                state = RecorderState.LOW_SPACE
-                reason = reason or (f"{free / MiB:.1f} MB free in {self._log_dir}, below the "
-                                    f"reserve of {self._reserve_bytes / MiB:.0f} MB")
-        if state is not self._health.state or reason != self._health.reason:
-            if state is RecorderState.LOW_SPACE and self._health.state is not state:
+        free: int | None
+        try:
+            free = shutil.disk_usage(self._log_dir).free
+        except OSError as err:
+            free, reason = None, f"free space unknown: {err}"
+        if free == 0:
+            state = RecorderState.FAILED
+            reason = f"OSError: [Errno {errno.ENOSPC}] No space left on device: {self._log_dir}"
+        elif self._reserve_bytes > 0 and (free is None or free < self._reserve_bytes):
+            state = RecorderState.LOW_SPACE
+            reason = reason or (f"{(free or 0) / MiB:.1f} MB free in {self._log_dir}, below "
+                                f"the reserve of {self._reserve_bytes / MiB:.0f} MB")
+        else:
+            reason = ""
+        was = self._health.state
+        if state is not was or reason != self._health.reason:
+            if state is RecorderState.FAILED and was is not state:
+                log.error("recording_disk_full", log_dir=str(self._log_dir))
+            elif state is RecorderState.LOW_SPACE and was is not state:
                 log.warning("recording_space_low", reason=reason)
-            elif self._health.state is RecorderState.LOW_SPACE and state is RecorderState.OK:
+            elif was is not RecorderState.OK and state is RecorderState.OK:
                 log.info("recording_space_recovered", log_dir=str(self._log_dir))
-            self._health = RecorderHealth(state, reason, self._health.failures)
+            failed = state is RecorderState.FAILED and was is not state
+            self._health = RecorderHealth(state, reason, self._health.failures + failed)
 
     def _set_failed(self, err: OSError) -> None:
         self._health = RecorderHealth(RecorderState.FAILED, f"{type(err).__name__}: {err}",
@@ -596,10 +678,23 @@ class Recorder:
             self.stats.written += 1
             self._drops_reported = dropped
 
+    def _write_link_summary(self, t_ns: int, *, due_only: bool = True) -> None:
+        """The robot link's summary for the period, when one is due (or at a close)."""
+        summary = self._link.summary(t_ns, due_only=due_only)
+        if summary is not None and self._file is not None:
+            stamp = max(t_ns, self._file.last_log_time)
+            data = self._trail.chain(schemas.ROBOT_LINK, stamp,
+                                     payloads.ROBOT_LINK.encode(summary))
+            self._file.add(schemas.ROBOT_LINK, stamp, data)
+            self.stats.written += 1
+            if self._on_message is not None:
+                self._on_message(schemas.ROBOT_LINK, stamp, data)
+
     def _maybe_split(self, now: float) -> None:
         f = self._file
         if f is not None and self._rotation.due(f.size(), now - f.opened,
-                                                cycle_open=self._open_cycle is not None):
+                                                cycle_open=self._open_cycle is not None,
+                                                chunks=f.chunks):
             self._close_file()
             self._open_file()
 
@@ -620,6 +715,7 @@ class Recorder:
         self.path = path
         self.stats.files += 1
         self.stats.written += 1  # the "recording opened" line
+        self._open_backoff.reset()
         self._health = RecorderHealth(failures=self._health.failures)
         self._check_space()
         _fsync_dir(self._log_dir)
@@ -642,15 +738,18 @@ class Recorder:
             self._file.writer.add_metadata(PRUNED_RECORD, self._trail.pruned(described[old]))
 
     def _close_file(self) -> None:
-        f, self._file = self._file, None
-        if f is None:
+        if self._file is None:
             return
+        with contextlib.suppress(OSError):
+            self._write_link_summary(time.time_ns(), due_only=False)
+        f, self._file = self._file, None
         try:
             f.close()
-        except OSError as err:
+        except OSError as err:  # a footer half written: cut back to the last whole chunk
             self.stats.errors += 1
             log.error("recording_finish_failed", path=str(f.path), error=str(err))
-        self._closed_bytes += f.flushed_bytes
+            f.abandon()
+        self._closed_bytes += f.written_end
 
     def _reopen(self) -> bool:
         if time.monotonic() < self._retry_open:
@@ -658,11 +757,12 @@ class Recorder:
         try:
             self._open_file()
         except OSError as err:
-            self._retry_open = time.monotonic() + _RETRY_OPEN_SECONDS
+            delay = self._open_backoff.next_delay()
+            self._retry_open = time.monotonic() + delay
             self.stats.errors += 1
             self._set_failed(err)
             log.error("recording_open_failed", log_dir=str(self._log_dir),
-                      error=str(err))
+                      error=str(err), retry_in_s=delay)
             return False
         return True
 
@@ -673,9 +773,49 @@ class Recorder:
                   error=str(err))
         f, self._file = self._file, None
         if f is not None:
-            with contextlib.suppress(OSError):
-                f.stream.close()
-        self._retry_open = time.monotonic() + _RETRY_OPEN_SECONDS
+            f.abandon()
+        self._retry_open = time.monotonic() + self._open_backoff.next_delay()
+
+
+class _LinkTally:
+    """The robot link's PING/PONG lines over a period (writer thread only): how many, and
+    the slowest round trip (a PONG matched to its PING by the sequence number)."""
+
+    _OUTSTANDING = 64  #: PINGs awaiting their PONG that are remembered (a dead link: no more)
+
+    def __init__(self, period_ns: int) -> None:
+        self.period_ns = period_ns
+        self.since_ns: int | None = None
+        self.pings = self.pongs = 0
+        self.worst_ns: int | None = None
+        self.sent: dict[str, int] = {}  #: PING sequence -> log time
+
+    def take(self, direction: Direction, line: str, t_ns: int) -> None:
+        if self.since_ns is None:
+            self.since_ns = t_ns
+        seq = line[5:]
+        if direction == "tx":
+            self.pings += 1
+            if len(self.sent) >= self._OUTSTANDING:
+                del self.sent[next(iter(self.sent))]
+            self.sent[seq] = t_ns
+            return
+        self.pongs += 1
+        sent = self.sent.pop(seq, None)
+        if sent is not None and (self.worst_ns is None or t_ns - sent > self.worst_ns):
+            self.worst_ns = t_ns - sent
+
+    def summary(self, t_ns: int, *, due_only: bool) -> RobotLink | None:
+        """The period's summary and a new period, if it is over (or `due_only` is False);
+        None when no line came or the period runs on."""
+        since = self.since_ns
+        if since is None or (due_only and t_ns - since < self.period_ns):
+            return None
+        summary: RobotLink = {
+            "since_ns": since, "until_ns": t_ns, "pings": self.pings, "pongs": self.pongs,
+            "worst_round_trip_s": None if self.worst_ns is None else self.worst_ns / 1e9}
+        self.since_ns, self.pings, self.pongs, self.worst_ns = None, 0, 0, None
+        return summary
 
 
 def _with_calibration(metadata: RunMetadata, calibration: dict[str, Any] | None) -> RunMetadata:

@@ -168,8 +168,9 @@ class CellRuntime:
                 cfg.config_text, recipes_json=cfg.recipes_json(),
                 calibration=None if calibration is None else calibration.to_dict()),
             split_bytes=rec.split_bytes, split_seconds=rec.split_hours * 3600.0,
-            retention_files=rec.keep_files, retention_bytes=rec.keep_bytes,
-            reserve_bytes=rec.reserve_bytes, signing_key=state_dir / RECORDING_KEY_FILE,
+            split_chunks=rec.split_chunks, retention_files=rec.keep_files,
+            retention_bytes=rec.keep_bytes, reserve_bytes=rec.reserve_bytes,
+            every_robot_line=rec.every_robot_line, signing_key=state_dir / RECORDING_KEY_FILE,
             on_message=self.monitoring.tap)
         self.journal = CycleJournal(self.recorder, IdSequence(state_dir / SEQUENCE_FILE),
                                     self.monitoring.metrics)
