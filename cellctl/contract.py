@@ -21,6 +21,9 @@ class State(IntEnum):
     Moving = 3
     AwaitingWeld = 4
     Reset = 5
+    #: the move is done: the plate is measured against the casting and corrective moves
+    #: may follow (only in a cell with tool markers)
+    Verifying = 6
     Fault = 9
 
 
@@ -86,6 +89,14 @@ REG_CYCLE_COUNT = 4
 REG_COMMAND_ACK = 5
 REG_LAST_MOTION = 6  # six registers: x y z (0.1 mm), o a t (0.01 deg)
 STATUS_BLOCK_SIZE = 12
+#: a cell with tool markers (closed loop) writes four more (112-115 with base 100)
+REG_ACHIEVED_MM = 12  # 0.01 mm, unsigned saturating
+REG_ACHIEVED_DEG = 13  # 0.001 degree
+REG_DRIFT_MM = 14  # 0.01 mm
+REG_CORRECTIONS = 15
+CLOSED_LOOP_BLOCK_SIZE = 16
+#: closed-loop register counts per unit: achieved mm, achieved degree, drift mm
+CLOSED_LOOP_SCALE = (100.0, 1000.0, 100.0)
 
 #: last_motion scale per component: register counts per mm (x y z) and per degree (o a t)
 MOTION_SCALE = (10.0, 10.0, 10.0, 100.0, 100.0, 100.0)

@@ -122,6 +122,26 @@ class HomeChecked:
 
 
 @dataclass(frozen=True)
+class Verified:
+    """The verification found the plate within its position tolerance (closed loop)."""
+
+    trigger: ClassVar[str] = "verified"
+    position_mm: float
+    angle_deg: float
+
+
+@dataclass(frozen=True)
+class CorrectionNeeded:
+    """The verification found the plate outside its tolerance: `oat` is the corrected
+    TRANS (still relative to home), within `verify.max_correction_*` and the soft limits."""
+
+    trigger: ClassVar[str] = "correction_needed"
+    oat: Oat
+    position_mm: float
+    angle_deg: float
+
+
+@dataclass(frozen=True)
 class HealthChanged:
     """The recorder's health or a link changed (the runtime looks at them, no I/O)."""
 
@@ -135,10 +155,12 @@ class HealthChanged:
 Input = (
     StartCmd | WeldDoneCmd | ResetCmd | CalibrateCmd | SafetyInput | FaultInput
     | CalibrationDone | Measured | MotionDone | HomeDone | HomeChecked | HealthChanged
+    | Verified | CorrectionNeeded
 )
 INPUT_TYPES: tuple[type, ...] = (
     StartCmd, WeldDoneCmd, ResetCmd, CalibrateCmd, SafetyInput, FaultInput,
     CalibrationDone, Measured, MotionDone, HomeDone, HomeChecked, HealthChanged,
+    Verified, CorrectionNeeded,
 )
 TRIGGERS: tuple[str, ...] = tuple(t.trigger for t in INPUT_TYPES)  # type: ignore[attr-defined]
 
@@ -177,14 +199,30 @@ class Measure:
 
 @dataclass(frozen=True)
 class Move:
-    """Send MOVE (through the runtime's motion gate); answer `MotionDone` or a fault."""
+    """Send MOVE (through the runtime's motion gate); answer `MotionDone` or a fault.
+    `corrective`: a closed loop's correction, at `verify.speed`."""
 
     oat: Oat
+    corrective: bool = False
+
+
+@dataclass(frozen=True)
+class Verify:
+    """Settle, collect the verification window, measure the plate against the casting;
+    answer `Verified`, `CorrectionNeeded` or a fault (POSITION_NOT_REACHED once
+    `corrections` reached `verify.max_corrections`)."""
+
+    valve_code: int
+    commanded: Oat
+    corrections: int
 
 
 @dataclass(frozen=True)
 class HomeMove:
-    """Send HOME (through the motion gate); answer `HomeDone` or a fault."""
+    """Send HOME (through the motion gate); answer `HomeDone` or a fault. `check_drift`
+    (RESET's HOME in a closed-loop cell): then look at the tool at home (CALIBRATION_DRIFT)."""
+
+    check_drift: bool = False
 
 
 @dataclass(frozen=True)
@@ -232,7 +270,7 @@ class Transitioned:
 
 
 Effect = (
-    Stop | Cancel | VerifyHome | Calibrate | Measure | Move | HomeMove | CycleStarted
+    Stop | Cancel | VerifyHome | Calibrate | Measure | Move | Verify | HomeMove | CycleStarted
     | CycleEnded | FaultRaised | Ignored | Transitioned
 )
 
@@ -276,6 +314,10 @@ class CellMachine:
     recording_reason: str = ""
     robot_link: bool = True
     mocap_link: bool = True
+    #: a cell with tool markers: after DONE the plate is verified (state 6)
+    closed_loop: bool = False
+    #: `verify.max_corrections`: corrective moves allowed per cycle
+    max_corrections: int = 2
     state: State = field(init=False)
     previous_safety: Safety = field(init=False)
     calibrating: bool = field(default=False, init=False)
@@ -285,6 +327,8 @@ class CellMachine:
     cycle_count: int = field(default=0, init=False)
     valve_code: int | None = field(default=None, init=False)
     target: Oat | None = field(default=None, init=False)
+    #: corrective moves sent in the current (or last) cycle
+    corrections: int = field(default=0, init=False)
     cycle_active: bool = field(default=False, init=False)
     completing: bool = field(default=False, init=False)
     _effects: list[Effect] = field(default_factory=list, init=False, repr=False)
@@ -335,7 +379,7 @@ class CellMachine:
         bits = StatusBit(0)
         if self.ready:
             bits |= StatusBit.READY
-        if self.calibrating or self.state in (S.Measuring, S.Moving, S.Reset):
+        if self.calibrating or self.state in (S.Measuring, S.Moving, S.Verifying, S.Reset):
             bits |= StatusBit.BUSY
         if self.state == S.AwaitingWeld:
             bits |= StatusBit.IN_POSITION
@@ -414,6 +458,15 @@ class CellMachine:
     def _robot_link_down(self, ev: EventData) -> bool:
         return not self.robot_link
 
+    def _verifies(self, ev: EventData) -> bool:
+        return self.closed_loop
+
+    def _drift_fault(self, ev: EventData) -> bool:
+        return bool(ev.kwargs["inp"].code == FaultCode.CALIBRATION_DRIFT)
+
+    def _no_correction_left(self, ev: EventData) -> bool:
+        return self.corrections >= self.max_corrections
+
     # actions (run before the state changes)
 
     def _before(self, row: Row, ev: EventData) -> None:
@@ -459,6 +512,30 @@ class CellMachine:
     def _begin_cycle(self, ev: EventData) -> None:
         self.valve_code = ev.kwargs["inp"].valve_code
         self.cycle_active = True
+        self.corrections = 0
+
+    def _take_drift(self, ev: EventData) -> None:
+        """A confirmed drift: the calibration is no longer trusted (CALIBRATED 0, READY 0)
+        until a new CALIBRATE; a RESET clears the fault, not the drift."""
+        self._take_fault(ev)
+        self.calibrated = False
+
+    def _correct(self, ev: EventData) -> None:
+        inp: CorrectionNeeded = ev.kwargs["inp"]
+        self.corrections += 1
+        self.target = inp.oat
+        self._effects.append(Move(inp.oat, corrective=True))
+
+    def _too_many_corrections(self, ev: EventData) -> None:
+        inp: CorrectionNeeded = ev.kwargs["inp"]
+        self._set_fault(FaultCode.POSITION_NOT_REACHED,
+                        f"plate {inp.position_mm:.2f} mm / {inp.angle_deg:.3f} deg off target "
+                        f"after {self.corrections} corrections (verify.max_corrections "
+                        f"{self.max_corrections})")
+
+    def _verify_again(self, ev: EventData) -> None:
+        assert self.valve_code is not None and self.target is not None
+        self._effects.append(Verify(self.valve_code, self.target, self.corrections))
 
     def _take_motion(self, ev: EventData) -> None:
         self.target = ev.kwargs["inp"].oat
@@ -524,9 +601,14 @@ class CellMachine:
         self.home = Home.AWAY
         self._effects.append(Move(self.target))
 
+    def on_enter_Verifying(self, ev: EventData) -> None:
+        self._verify_again(ev)
+
     def on_enter_Reset(self, ev: EventData) -> None:
         self.home = Home.UNKNOWN
-        self._effects.append(HomeMove())
+        after_fault = ev.transition is not None and ev.transition.source == S.Fault.name
+        self._effects.append(HomeMove(check_drift=self.closed_loop and after_fault
+                                      and self.calibrated))
 
     def on_enter_Fault(self, ev: EventData) -> None:
         assert ev.transition is not None
@@ -581,6 +663,10 @@ NOT_AT_HOME = Guard(M._not_at_home, "not at home",
                     "robot away from home while ROBOT_READY is 1")
 ROBOT_LINK_DOWN = Guard(M._robot_link_down, "robot link down",
                         "the robot link is down (ROBOT_LINK_OK is 0)")
+VERIFIES = Guard(M._verifies, "closed loop", "the cell has tool markers (closed loop)")
+DRIFT = Guard(M._drift_fault, "CALIBRATION_DRIFT", "the fault is CALIBRATION_DRIFT")
+NO_CORRECTION_LEFT = Guard(M._no_correction_left, "no correction left",
+                           "`verify.max_corrections` corrective moves were sent already")
 HAS_CALIBRATION = Guard(M._has_calibration, "calibrated",
                         "a valid calibration is loaded")
 
@@ -613,7 +699,7 @@ ROWS: tuple[Row, ...] = (
         " else UNKNOWN_RECIPE", guard=START_REFUSED, action=M._refuse_start),
     Row("start", (S.Calibrated,), S.Measuring, "new cycle: collect the casting's window",
         action=M._begin_cycle),
-    Row("start", (S.Measuring, S.Moving, S.AwaitingWeld, S.Reset), None,
+    Row("start", (S.Measuring, S.Moving, S.Verifying, S.AwaitingWeld, S.Reset), None,
         "ignored: a cycle is running"),
     Row("start", (S.Fault,), None, "ignored: RESET first"),
     # WELD_DONE
@@ -637,7 +723,7 @@ ROWS: tuple[Row, ...] = (
         guard=CALIBRATE_REFUSED, action=M._refuse_calibrate),
     Row("calibrate", IDLE_ISH, None, "calibration starts (BUSY): collect the T-rod window",
         action=M._begin_calibration),
-    Row("calibrate", (S.Measuring, S.Moving, S.AwaitingWeld, S.Reset, S.Fault), None,
+    Row("calibrate", (S.Measuring, S.Moving, S.Verifying, S.AwaitingWeld, S.Reset, S.Fault), None,
         "ignored: only from Idle or Calibrated"),
     # safety bits changed
     Row("safety_changed", IDLE_ISH, S.Fault,
@@ -646,17 +732,20 @@ ROWS: tuple[Row, ...] = (
     Row("safety_changed", IDLE_ISH, None,
         "no fault: READY follows; ROBOT_READY 0 forgets the home position, 1 asks WHERE again",
         action=M._idle_safety),
-    Row("safety_changed", (S.Measuring, S.Moving, S.Reset), S.Fault,
+    Row("safety_changed", (S.Measuring, S.Moving, S.Verifying, S.Reset), S.Fault,
         "ESTOP / GUARD_OPEN / ROBOT_NOT_READY (ESTOP wins)", guard=UNSAFE,
         action=M._safety_fault),
     Row("safety_changed", (S.AwaitingWeld,), S.Fault, "ESTOP / ROBOT_NOT_READY",
         guard=WELD_UNSAFE, action=M._safety_fault),
-    Row("safety_changed", (S.Measuring, S.Moving, S.Reset, S.AwaitingWeld), None,
+    Row("safety_changed", (S.Measuring, S.Moving, S.Verifying, S.Reset, S.AwaitingWeld), None,
         "no fault (in AwaitingWeld the guard may open for welding; the robot holds still)"),
     Row("safety_changed", (S.Fault,), None,
         "noted (RESET needs all bits 1); a bit that falls sends STOP again",
         action=M._stop_on_drop),
     # any contract fault
+    Row("fault", tuple(s for s in ALL if s != S.Fault), S.Fault,
+        "STOP, the fault's code, the record; CALIBRATED 0 until a new CALIBRATE (a RESET"
+        " clears the fault, not the drift)", guard=DRIFT, action=M._take_drift),
     Row("fault", tuple(s for s in ALL if s != S.Fault), S.Fault,
         "STOP, the fault's code, the record", action=M._take_fault),
     Row("fault", (S.Fault,), None, "STOP again and recorded; the first fault code stays",
@@ -670,8 +759,24 @@ ROWS: tuple[Row, ...] = (
     Row("measured", (S.Measuring,), S.Fault, "ESTOP / GUARD_OPEN / ROBOT_NOT_READY",
         action=M._safety_fault),
     Row("measured", tuple(s for s in ALL if s != S.Measuring), None, STALE),
+    Row("motion_done", (S.Moving,), S.Verifying,
+        "settle, then measure the plate against the casting", guard=VERIFIES),
     Row("motion_done", (S.Moving,), S.AwaitingWeld, "IN_POSITION: the operator may weld"),
-    Row("motion_done", tuple(s for s in ALL if s != S.Moving), None, STALE),
+    Row("motion_done", (S.Verifying,), None, "the correction is done: verify again",
+        action=M._verify_again),
+    Row("motion_done", tuple(s for s in ALL if s not in (S.Moving, S.Verifying)), None, STALE),
+    Row("verified", (S.Verifying,), S.AwaitingWeld,
+        "IN_POSITION: the plate is within its tolerance, the operator may weld"),
+    Row("verified", tuple(s for s in ALL if s != S.Verifying), None, STALE),
+    Row("correction_needed", (S.Verifying,), S.Fault,
+        "POSITION_NOT_REACHED, STOP, nothing welded", guard=NO_CORRECTION_LEFT,
+        action=M._too_many_corrections),
+    Row("correction_needed", (S.Verifying,), S.Fault, "ESTOP / GUARD_OPEN / ROBOT_NOT_READY",
+        guard=UNSAFE, action=M._safety_fault),
+    Row("correction_needed", (S.Verifying,), None,
+        "corrective MOVE at `verify.speed` (through the motion gate); stays in Verifying",
+        action=M._correct),
+    Row("correction_needed", tuple(s for s in ALL if s != S.Verifying), None, STALE),
     Row("home_done", (S.Reset,), S.Calibrated, "at home; a finished cycle counts",
         guard=HAS_CALIBRATION, action=M._home_reached),
     Row("home_done", (S.Reset,), S.Idle, "at home, no calibration", action=M._home_reached),
@@ -680,7 +785,8 @@ ROWS: tuple[Row, ...] = (
         guard=NOT_AT_HOME, action=M._not_home_fault),
     Row("home_checked", IDLE_ISH, None,
         "robot confirmed at home (only while ROBOT_READY is 1)", action=M._home_checked),
-    Row("home_checked", (S.Measuring, S.Moving, S.AwaitingWeld, S.Reset, S.Fault), None, STALE),
+    Row("home_checked", (S.Measuring, S.Moving, S.Verifying, S.AwaitingWeld, S.Reset, S.Fault),
+        None, STALE),
     # the recorder's health and the links
     Row("health_changed", ALL, None,
         "RECORDING_OK, ROBOT_LINK_OK, MOCAP_LINK_OK follow; with `recording.required` READY"

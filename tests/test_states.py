@@ -18,6 +18,7 @@ from cellctl.states import (
     Cancel,
     CellMachine,
     CycleEnded,
+    CorrectionNeeded,
     CycleStarted,
     FaultInput,
     FaultRaised,
@@ -39,6 +40,8 @@ from cellctl.states import (
     StatusBit,
     Stop,
     Transitioned,
+    Verified,
+    Verify,
     VerifyHome,
     WeldDoneCmd,
 )
@@ -65,6 +68,7 @@ def at_home(calibrated: bool = True) -> CellMachine:
 
 def machine_in(state: State) -> CellMachine:
     m = at_home(calibrated=state != State.Idle)
+    m.closed_loop = state == State.Verifying
     path: dict[State, list[states.Input]] = {
         State.Idle: [],
         State.Calibrated: [],
@@ -72,6 +76,7 @@ def machine_in(state: State) -> CellMachine:
         State.Moving: [StartCmd(RECIPE), Measured(OAT)],
         State.AwaitingWeld: [StartCmd(RECIPE), Measured(OAT), MotionDone()],
         State.Reset: [StartCmd(RECIPE), Measured(OAT), MotionDone(), WeldDoneCmd()],
+        State.Verifying: [StartCmd(RECIPE), Measured(OAT), MotionDone()],
         State.Fault: [FaultInput(FaultCode.MOCAP_LOST, "test")],
     }
     for inp in path[state]:
@@ -87,7 +92,7 @@ def kinds(effects: list[states.Effect]) -> list[type]:
 def test_state_register_values_are_the_contracts() -> None:
     assert {s.name: int(s) for s in State} == {
         "Idle": 0, "Calibrated": 1, "Measuring": 2, "Moving": 3, "AwaitingWeld": 4,
-        "Reset": 5, "Fault": 9,
+        "Reset": 5, "Verifying": 6, "Fault": 9,
     }
     assert [int(b) for b in StatusBit] == [1, 2, 4, 8, 16, 32, 64, 128]
 
@@ -331,6 +336,7 @@ def test_every_input_is_defined_in_every_state(state: State, trigger_type: type)
         Measured: Measured(OAT), MotionDone: MotionDone(), HomeDone: HomeDone(),
         HomeChecked: HomeChecked(True, "x"),
         HealthChanged: HealthChanged(False, False, False, "x"),
+        Verified: Verified(0.1, 0.01), CorrectionNeeded: CorrectionNeeded(OAT, 1.0, 0.1),
     }
     m = machine_in(state)
     m.handle(samples[trigger_type])  # never a MachineError
@@ -391,19 +397,21 @@ inputs = st.one_of(
     st.just(CalibrationDone()), st.just(Measured(OAT)), st.just(MotionDone()),
     st.just(HomeDone()), st.builds(HomeChecked, st.booleans(), st.just("random")),
     st.builds(HealthChanged, st.booleans(), st.booleans(), st.booleans(), st.just("random")),
+    st.just(Verified(0.1, 0.01)), st.just(CorrectionNeeded(OAT, 1.0, 0.1)),
 )
 
 
 @settings(max_examples=400, deadline=None)
 @given(calibrated=st.booleans(), start_safety=bits, required=st.booleans(),
-       sequence=st.lists(inputs, max_size=60))
+       closed_loop=st.booleans(), sequence=st.lists(inputs, max_size=60))
 def test_random_sequences_never_move_outside_the_rules(
-    calibrated: bool, start_safety: Safety, required: bool, sequence: list[states.Input]
+    calibrated: bool, start_safety: Safety, required: bool, closed_loop: bool,
+    sequence: list[states.Input],
 ) -> None:
     m = CellMachine(recipes=frozenset({RECIPE}), calibrated=calibrated, safety=start_safety,
-                    recording_required=required)
+                    recording_required=required, closed_loop=closed_loop)
     m.take_effects()
-    moves_this_cycle = 0
+    moves_this_cycle = corrections = 0
     faulted_since_start = False
     for inp in sequence:
         before = m.state
@@ -412,7 +420,13 @@ def test_random_sequences_never_move_outside_the_rules(
         for e in eff:
             if isinstance(e, Move | HomeMove):
                 assert m.safety.all_ok, f"{e} with safety {m.safety}"
-            if isinstance(e, Move):
+            if isinstance(e, Move) and e.corrective:
+                # a correction: only a closed-loop cell's verification asks for one, in 6
+                assert closed_loop and isinstance(inp, CorrectionNeeded)
+                assert before == m.state == State.Verifying and not faulted_since_start
+                corrections += 1
+                assert corrections <= m.max_corrections
+            elif isinstance(e, Move):
                 assert isinstance(inp, Measured) and before == State.Measuring
                 assert was_calibrated and not faulted_since_start
                 moves_this_cycle += 1
@@ -423,7 +437,9 @@ def test_random_sequences_never_move_outside_the_rules(
             if isinstance(e, CycleStarted):
                 assert before == State.Calibrated and m.ready is False
                 assert m.recording_ok or not required, "no cycle starts unrecorded"
-                moves_this_cycle, faulted_since_start = 0, False
+                moves_this_cycle, corrections, faulted_since_start = 0, 0, False
+            if isinstance(e, Transitioned) and e.dest == State.Verifying:
+                assert closed_loop and before == State.Moving
         if any(isinstance(e, FaultRaised) for e in eff):
             assert isinstance(eff[0], Stop)
             faulted_since_start = True

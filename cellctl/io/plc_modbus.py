@@ -25,7 +25,10 @@ from cellctl.config import PlcConfig
 from cellctl.contract import (
     ALL_COMMANDS,
     COMMAND_BLOCK_SIZE,
+    CLOSED_LOOP_BLOCK_SIZE,
+    CLOSED_LOOP_SCALE,
     MOTION_SCALE,
+    REG_ACHIEVED_MM,
     REG_CYCLE_COUNT,
     REG_FAULT_CODE,
     REG_LAST_MOTION,
@@ -69,15 +72,45 @@ def _from_int16(word: int, scale: float) -> float:
     return (word - 0x10000 if word & 0x8000 else word) / scale
 
 
+def _to_uint16(value: float, scale: float) -> int:
+    """Scale, round and saturate to an unsigned 16-bit value (NaN or negative: 0)."""
+    if not value > 0:
+        return 0
+    return min(0xFFFF, round(value * scale)) if math.isfinite(value) else 0xFFFF
+
+
+@dataclass(frozen=True)
+class LoopFigures:
+    """Registers 112-115 of a cell with tool markers: the last verification's achieved
+    plate error, the last drift at home, the corrective moves of the current or last cycle."""
+
+    achieved_mm: float = 0.0
+    achieved_deg: float = 0.0
+    drift_mm: float = 0.0
+    corrections: int = 0
+
+    def to_registers(self) -> list[int]:
+        mm, deg, drift = CLOSED_LOOP_SCALE
+        return [_to_uint16(self.achieved_mm, mm), _to_uint16(self.achieved_deg, deg),
+                _to_uint16(self.drift_mm, drift), max(0, min(0xFFFF, self.corrections))]
+
+    @classmethod
+    def from_registers(cls, words: Sequence[int]) -> LoopFigures:
+        mm, deg, drift = CLOSED_LOOP_SCALE
+        return cls(words[0] / mm, words[1] / deg, words[2] / drift, words[3])
+
+
 @dataclass(frozen=True)
 class StatusBlock:
-    """What cellctl shows the PLC; `last_motion=None` (no motion yet) is written as zeros."""
+    """What cellctl shows the PLC; `last_motion=None` (no motion yet) is written as zeros.
+    `loop` is None in a cell without tool markers: the block stays 12 registers."""
 
     state: int = 0
     status: int = 0
     fault_code: int = 0
     cycle_count: int = 0
     last_motion: Oat | None = None
+    loop: LoopFigures | None = None
 
     def __post_init__(self) -> None:
         for name in ("state", "status", "fault_code"):
@@ -89,8 +122,9 @@ class StatusBlock:
             raise ValueError(f"StatusBlock.last_motion must be finite, got {self.last_motion}")
 
     def to_registers(self, pc_heartbeat: int, command_ack: int) -> list[int]:
-        """The whole status block (12 registers) as written with FC16."""
+        """The whole status block (12 registers, 16 with `loop`) as written with FC16."""
         motion = self.last_motion or Oat(0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+        loop = [] if self.loop is None else self.loop.to_registers()
         return [
             int(self.state),
             int(self.status),
@@ -99,18 +133,23 @@ class StatusBlock:
             self.cycle_count & 0xFFFF,
             command_ack & 0xFFFF,
             *(_to_int16(v, s) for v, s in zip(motion, MOTION_SCALE, strict=True)),
+            *loop,
         ]
 
     @classmethod
     def from_registers(cls, regs: Sequence[int]) -> StatusBlock:
-        """Decode a status block as the PLC reads it (heartbeat and ack are not part of it)."""
+        """Decode a status block as the PLC reads it (heartbeat and ack are not part of it);
+        16 registers carry the closed loop's figures."""
         words = regs[REG_LAST_MOTION : REG_LAST_MOTION + 6]
+        loop = (LoopFigures.from_registers(regs[REG_ACHIEVED_MM:CLOSED_LOOP_BLOCK_SIZE])
+                if len(regs) >= CLOSED_LOOP_BLOCK_SIZE else None)
         return cls(
             state=regs[REG_STATE],
             status=regs[REG_STATUS],
             fault_code=regs[REG_FAULT_CODE],
             cycle_count=regs[REG_CYCLE_COUNT],
             last_motion=Oat(*(_from_int16(w, s) for w, s in zip(words, MOTION_SCALE, strict=True))),
+            loop=loop,
         )
 
 

@@ -28,6 +28,7 @@ from pymodbus.simulator import DataType, SimData, SimDevice
 from cellctl import argtypes
 from cellctl.config import ConfigError, PlcConfig, load_config
 from cellctl.contract import (
+    CLOSED_LOOP_BLOCK_SIZE,
     COMMAND_BLOCK_SIZE,
     REG_COMMAND,
     REG_COMMAND_ACK,
@@ -60,7 +61,10 @@ OPERATOR_STEP: dict[int, Command] = {
 
 
 class PlcSim:
-    """Modbus TCP server on `host:port` (port 0 picks a free one), or RTU on `serial_port`."""
+    """Modbus TCP server on `host:port` (port 0 picks a free one), or RTU on `serial_port`.
+
+    `closed_loop`: map the 16-register status block of a cell with tool markers (112-115:
+    achieved error, drift, corrections); else the 12 of every other cell."""
 
     def __init__(
         self,
@@ -76,6 +80,7 @@ class PlcSim:
         command_base: int = 0,
         status_base: int = 100,
         heartbeat_period: float = 0.05,
+        closed_loop: bool = False,
     ) -> None:
         self.host = host
         self.port = port
@@ -85,8 +90,9 @@ class PlcSim:
         self.command_base = command_base
         self.status_base = status_base
         self.heartbeat_period = heartbeat_period
+        self.status_size = CLOSED_LOOP_BLOCK_SIZE if closed_loop else STATUS_BLOCK_SIZE
         self._regs = {a: 0 for a in range(command_base, command_base + COMMAND_BLOCK_SIZE)}
-        self._regs.update({a: 0 for a in range(status_base, status_base + STATUS_BLOCK_SIZE)})
+        self._regs.update({a: 0 for a in range(status_base, status_base + self.status_size)})
         #: (function code, address, count) of recent requests, newest last
         self.requests: deque[tuple[int, int, int]] = deque(maxlen=1000)
         self._written = asyncio.Event()
@@ -107,7 +113,7 @@ class PlcSim:
             simdata=[
                 SimData(self.command_base, count=COMMAND_BLOCK_SIZE,
                         datatype=DataType.REGISTERS, readonly=True),
-                SimData(self.status_base, count=STATUS_BLOCK_SIZE, datatype=DataType.REGISTERS),
+                SimData(self.status_base, count=self.status_size, datatype=DataType.REGISTERS),
             ],
             action=self._on_request,
         )
@@ -189,7 +195,7 @@ class PlcSim:
         return [self._regs[a] for a in range(address, address + count)]
 
     def status(self) -> StatusBlock:
-        return StatusBlock.from_registers(self.registers(self.status_base, STATUS_BLOCK_SIZE))
+        return StatusBlock.from_registers(self.registers(self.status_base, self.status_size))
 
     async def wait_state(self, state: int, timeout: float) -> None:
         await self._until(lambda: self.status().state == state, timeout, f"state {state}")
@@ -297,8 +303,11 @@ def describe(block: StatusBlock) -> str:
     missing = [f"!{b.name}" for b in (StatusBit.RECORDING_OK, StatusBit.ROBOT_LINK_OK,
                                       StatusBit.MOCAP_LINK_OK) if not block.status & b]
     state, fault = _name(State, block.state), _name(FaultCode, block.fault_code)
+    loop = "" if block.loop is None else (
+        f"; achieved {block.loop.achieved_mm:.2f} mm / {block.loop.achieved_deg:.3f} deg, "
+        f"drift {block.loop.drift_mm:.2f} mm, corrections {block.loop.corrections}")
     return (f"state {state}, fault {block.fault_code} {fault}, cycles {block.cycle_count}: "
-            + " ".join([*names, *missing]))
+            + " ".join([*names, *missing]) + loop)
 
 
 def _name(enum: type[IntEnum], value: int) -> str:
@@ -337,8 +346,10 @@ def add_cli(parser: argparse.ArgumentParser) -> None:
 
 def _sim_from_args(args: argparse.Namespace) -> PlcSim:
     # the layout warnings are check-config's and the controller's to log, once
-    cfg = load_config(args.config, log_warnings=False).plc if args.config else PlcConfig(port=5020)
+    cell = load_config(args.config, log_warnings=False) if args.config else None
+    cfg = cell.plc if cell is not None else PlcConfig(port=5020)
     return PlcSim(
+        closed_loop=cell is not None and cell.closed_loop,
         host=args.host or "127.0.0.1",
         port=cfg.port if args.port is None else args.port,
         unit_id=cfg.unit_id if args.unit_id is None else args.unit_id,
