@@ -135,7 +135,8 @@ def test_a_fault_from_each_state_stops_first(state: State) -> None:
     else:
         assert eff[1] == Cancel() and raised[0].state == state
         assert m.fault_code == FaultCode.ROBOT_ERROR
-    in_cycle = state in (State.Measuring, State.Moving, State.AwaitingWeld, State.Reset)
+    in_cycle = state in (State.Measuring, State.Moving, State.Verifying, State.AwaitingWeld,
+                         State.Reset)
     ended = [e for e in eff if isinstance(e, CycleEnded)]
     assert ended == ([CycleEnded(False, FaultCode.ROBOT_ERROR, "ERR 12 collision")]
                      if in_cycle else [])
