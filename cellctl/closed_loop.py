@@ -19,16 +19,18 @@ Transform functions are their one-pose twins.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import StrEnum
 
 import numpy as np
 from numpy.typing import ArrayLike
 
-from cellctl.config import Recipe, ToolConfig, VerifyConfig
-from cellctl.faults import PositionNotReached
+from cellctl.config import CellConfig, Recipe, ToolConfig, VerifyConfig
+from cellctl.faults import MarkersInvalid, PositionNotReached
+from cellctl.labelling import Body, Region, fit_checked, label_body, second_instance
 from cellctl.registration import FloatArray
-from cellctl.solver import tool_target
+from cellctl.solver import Measurement, ToolAtHome, measure_body, tool_target
 from cellctl.transform import Transform, rotation_angles_deg, rotation_vectors
 
 #: false-alarm probability of one drift look at the alarm level (issue 12: < 1e-5)
@@ -37,6 +39,12 @@ DRIFT_FALSE_ALARM = 1e-5
 DRIFT_FALSE_WARNING = 1e-3
 #: degrees of freedom of the drift statistic: 3 translation + 3 rotation
 DRIFT_DOF = 6
+#: the tool's origin is looked for within this of its predicted place (mm, each axis of
+#: the predicted tool frame): the robot's absolute error and a drift are far smaller
+TOOL_SEARCH_MM = 50.0
+#: a casting whose mean markers differ between the Measuring and the verification window
+#: by more than this many standard deviations of that difference moved (or is mislabelled)
+CASTING_MOVED_SIGMAS = 6.0
 
 
 def plate_in_tool(recipe: Recipe, tool: ToolConfig) -> Transform:
@@ -287,3 +295,119 @@ def drift_check(seen: Transform, reference: Transform, model: DriftModel) -> Dri
     stat = float(model.statistics_batch(d.rotation, d.translation))
     return DriftCheck(d, float(np.linalg.norm(d.translation)), d.rotation_angle_deg(), stat,
                       model.level(stat))
+
+
+# --- the windows of a closed-loop cell: two bodies, the tool first ---------------------
+
+
+def predicted_region(predicted: Transform, half_width_mm: float = TOOL_SEARCH_MM) -> Region:
+    """A box of +/- `half_width_mm` around the predicted origin, in the predicted frame."""
+    half = np.full(3, half_width_mm)
+    return Region(predicted.rotation, np.array(predicted.translation, dtype=float), -half, half)
+
+
+def measure_tool(frames: Sequence[ArrayLike], cfg: CellConfig,
+                 predicted: Transform) -> tuple[Measurement, list[FloatArray]]:  # fmt: skip
+    """Label the tool first (its drawn layout, its origin near `predicted` = T_C_R from
+    the calibration and the commanded motion), register it, and hand back each used
+    frame's points without the tool's: the casting is labelled among those. Raises
+    MarkersInvalid."""
+    layout = cfg.tool.markers
+    if layout is None:
+        raise ValueError("measure_tool needs [tool.markers]")
+    body = Body.of(layout, cfg.solver, 0.0, predicted_region(predicted))
+    try:
+        tool, rest = measure_body(frames, body, cfg.solver)
+    except MarkersInvalid as err:
+        raise MarkersInvalid(f"tool markers: {err.reason}") from None
+    return tool, rest.frame_points()
+
+
+def home_drift(tool: Measurement, home: ToolAtHome, cfg: CellConfig) -> DriftCheck:
+    """The drift of the tool measured at home from the calibration's `home` (DriftModel
+    of the drawn layout, this window's and the calibration's frames)."""
+    assert cfg.tool.markers is not None
+    model = DriftModel.for_layout(cfg.tool.markers.points(), cfg.solver.marker_sigma,
+                                  tool.frames_used, home.frames_used,
+                                  cfg.verify.repeatability_mm)  # fmt: skip
+    return drift_check(tool.pose, home.home, model)
+
+
+def drift_dict(check: DriftCheck) -> dict[str, object]:
+    """JSON-safe, for the record."""
+    return {"translation_mm": check.translation_mm, "rotation_deg": check.rotation_deg,
+            "statistic": check.statistic, "level": check.level.value,
+            "drift": check.drift.to_list()}
+
+
+@dataclass(frozen=True, eq=False)
+class CastingSeen:
+    """The casting as the Measuring window saw it: the pose and the mean markers."""
+
+    T_C_V: Transform
+    #: (M, 3) mean markers in model order, mm in {C}
+    points: FloatArray
+    frames: int
+
+
+@dataclass(frozen=True, eq=False)
+class Verification:
+    """One verification window: the tool, the casting (refined), the plate's error."""
+
+    tool: Measurement
+    T_C_V: Transform
+    #: frames of this window in which the casting was labelled (0: hidden by the plate)
+    casting_frames: int
+    #: largest distance of a casting marker between the two windows (mm); None: hidden
+    casting_shift_mm: float | None
+    error: PlateError
+    #: T_C_R*: where the tool should be, from the casting seen and the recipe's target
+    T_C_R_target: Transform
+
+    def to_dict(self) -> dict[str, object]:
+        """JSON-safe, for the record (/tf shows T_C_R and T_C_R_target)."""
+        return {"T_C_R": self.tool.pose.to_list(), "T_C_V": self.T_C_V.to_list(),
+                "T_C_R_target": self.T_C_R_target.to_list(),
+                "tool_rms_mm": self.tool.rms_mm, "tool_frames": self.tool.frames_used,
+                "casting_frames": self.casting_frames,
+                "casting_shift_mm": self.casting_shift_mm,
+                "position_mm": self.error.position_mm, "angle_deg": self.error.angle_deg,
+                "tool_error": self.error.tool_error.to_list()}
+
+
+def verify_window(frames: Sequence[ArrayLike], recipe: Recipe, casting: CastingSeen,
+                  predicted_tool: Transform, cfg: CellConfig) -> Verification:  # fmt: skip
+    """The plate against its target from one window after the move (docs/solver.md).
+
+    The tool first, then the casting among what is left: where visible its markers are
+    checked against the Measuring window (a casting that moved, or a label mix-up, is
+    MarkersInvalid) and averaged with it, frame-weighted; where the plate hides it the
+    Measuring pose stands. The second-casting rule applies to what is left after both.
+    """
+    tool, rest = measure_tool(frames, cfg, predicted_tool)
+    body = Body.of(recipe.markers, cfg.solver, recipe.tolerance)
+    try:
+        avg = label_body(rest, body)
+    except MarkersInvalid:
+        avg = None  # hidden (the plate): the Measuring window's pose stands
+    T_C_V, shift, seen = casting.T_C_V, None, 0
+    if avg is not None:
+        ambiguous = second_instance(avg.leftovers, body)
+        if ambiguous is not None:
+            raise MarkersInvalid(f"verification: {ambiguous}")
+        seen = avg.frames_used
+        shift = float(np.linalg.norm(avg.points - casting.points, axis=1).max())
+        limit = CASTING_MOVED_SIGMAS * cfg.solver.marker_sigma * math.sqrt(
+            1.0 / casting.frames + 1.0 / seen)  # fmt: skip
+        if shift > limit:
+            raise MarkersInvalid(
+                f"verification: a casting marker is {shift:.2f} mm from where the Measuring "
+                f"window saw it (more than {limit:.2f} mm): the casting moved, or its "
+                "labels are mixed up")
+        mean = (casting.frames * casting.points + seen * avg.points) / (casting.frames + seen)
+        rotation, translation, _, problem = fit_checked(mean, body)
+        if problem is not None:
+            raise MarkersInvalid(f"verification: casting markers: {problem}")
+        T_C_V = Transform(rotation, translation)
+    error = recipe_plate_error(tool.pose, T_C_V, recipe, cfg.tool)
+    return Verification(tool, T_C_V, seen, shift, error, T_C_V @ tool_target(recipe, cfg.tool))

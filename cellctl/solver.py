@@ -33,6 +33,7 @@ from cellctl.labelling import (
     Averaged,
     Body,
     Labelled,
+    Leftovers,
     Region,
     RejectedFrame,
     fit_checked,
@@ -60,6 +61,7 @@ __all__ = [
     "cross_point_errors",
     "label_frame",
     "measure",
+    "measure_body",
     "model_hash",
     "motions_batch",
     "register",
@@ -202,8 +204,15 @@ def measure(
     area: Region | None = None,
 ) -> Measurement:  # fmt: skip
     """Label one body in a window, average and register it; raises MarkersInvalid."""
-    body = Body.of(model, cfg, tolerance_mm, area)
-    return _registered(label_body(frames, body), body, cfg)
+    return measure_body(frames, Body.of(model, cfg, tolerance_mm, area), cfg)[0]
+
+
+def measure_body(frames: Sequence[ArrayLike], body: Body,
+                 cfg: SolverConfig) -> tuple[Measurement, Leftovers]:  # fmt: skip
+    """`measure` of a `Body`, with what it left of the used frames: the next known body
+    (the casting, after the tool) is labelled among these. Raises MarkersInvalid."""
+    avg = label_body(frames, body)
+    return _registered(avg, body, cfg), avg.leftovers
 
 
 # --- calibration ------------------------------------------------------------------

@@ -17,8 +17,8 @@ from cellctl.states import (
     CalibrationDone,
     Cancel,
     CellMachine,
-    CycleEnded,
     CorrectionNeeded,
+    CycleEnded,
     CycleStarted,
     FaultInput,
     FaultRaised,
@@ -515,3 +515,98 @@ def test_reset_while_the_robot_link_is_down_is_ignored() -> None:
     assert eff == [Ignored("reset", State.Fault, why)]
     m.handle(HEALTHY)
     assert kinds(m.handle(ResetCmd())) == [HomeMove, Transitioned] and m.state == State.Reset
+
+
+# --- Verifying (state 6): a cell with tool markers --------------------------------------
+
+
+def verifying() -> CellMachine:
+    m = machine_in(State.Verifying)
+    assert m.closed_loop and m.corrections == 0
+    return m
+
+
+def test_an_open_loop_cell_never_verifies() -> None:
+    m = machine_in(State.AwaitingWeld)
+    assert not m.closed_loop and m.state == State.AwaitingWeld
+
+
+def test_motion_done_verifies_then_in_position() -> None:
+    m = at_home()
+    m.closed_loop = True
+    m.handle(StartCmd(RECIPE))
+    m.handle(Measured(OAT))
+    eff = m.handle(MotionDone())
+    assert m.state == State.Verifying and Verify(RECIPE, OAT, 0) in eff
+    assert m.status & StatusBit.BUSY and not m.status & StatusBit.IN_POSITION
+    eff = m.handle(Verified(0.2, 0.05))
+    assert m.state == State.AwaitingWeld and m.status & StatusBit.IN_POSITION
+    assert not any(isinstance(e, Move | HomeMove) for e in eff)
+
+
+def test_a_correction_is_a_corrective_move_in_state_6_then_verified_again() -> None:
+    m = verifying()
+    corrected = Oat(10.5, -5.0, -100.0, 1.0, 2.0, 3.1)
+    eff = m.handle(CorrectionNeeded(corrected, 1.2, 0.3))
+    assert eff == [Move(corrected, corrective=True)] and m.state == State.Verifying
+    assert m.corrections == 1 and m.target == corrected
+    assert m.handle(MotionDone()) == [Verify(RECIPE, corrected, 1)]
+    m.handle(CorrectionNeeded(OAT, 0.8, 0.1))
+    m.handle(MotionDone())
+    assert m.corrections == 2
+    # no correction left: POSITION_NOT_REACHED, STOP first, nothing moves, no weld
+    eff = m.handle(CorrectionNeeded(corrected, 0.7, 0.1))
+    assert isinstance(eff[0], Stop) and m.state == State.Fault
+    assert m.fault_code == FaultCode.POSITION_NOT_REACHED
+    assert not any(isinstance(e, Move) for e in eff)
+    ended = next(e for e in eff if isinstance(e, CycleEnded))
+    assert ended.fault == FaultCode.POSITION_NOT_REACHED
+
+
+def test_a_correction_waits_for_no_safety_bit() -> None:
+    m = verifying()
+    m.safety = Safety(True, False, True)
+    eff = m.handle(CorrectionNeeded(OAT, 1.0, 0.1))
+    assert m.state == State.Fault and m.fault_code == FaultCode.GUARD_OPEN
+    assert not any(isinstance(e, Move) for e in eff)
+
+
+@pytest.mark.parametrize("bits", [Safety(False, True, True), Safety(True, False, True),
+                                  Safety(True, True, False)])
+def test_verifying_keeps_every_safety_rule_of_moving(bits: Safety) -> None:
+    m = verifying()
+    eff = m.handle(SafetyInput(bits))
+    assert m.state == State.Fault and isinstance(eff[0], Stop) and eff[1] == Cancel()
+
+
+@pytest.mark.parametrize("inp", [StartCmd(RECIPE), WeldDoneCmd(), ResetCmd(), CalibrateCmd(),
+                                 Measured(OAT), HomeDone(), CalibrationDone(),
+                                 HomeChecked(True, "x")])
+def test_commands_and_stale_answers_are_ignored_in_verifying(inp: states.Input) -> None:
+    m = verifying()
+    eff = m.handle(inp)
+    assert m.state == State.Verifying and kinds(eff) == [Ignored]
+
+
+def test_a_confirmed_drift_drops_the_calibration_until_calibrate() -> None:
+    m = at_home()
+    m.closed_loop = True
+    m.handle(StartCmd(RECIPE))
+    eff = m.handle(FaultInput(FaultCode.CALIBRATION_DRIFT, "drift"))
+    assert isinstance(eff[0], Stop) and not any(isinstance(e, Move) for e in eff)
+    assert m.state == State.Fault and not m.calibrated
+    assert not m.status & (StatusBit.CALIBRATED | StatusBit.READY)
+    eff = m.handle(ResetCmd())  # clears the fault, not the drift
+    assert HomeMove(check_drift=False) in eff
+    m.handle(HomeDone())
+    assert m.state == State.Idle and not m.ready and not m.status & StatusBit.CALIBRATED
+    assert kinds(m.handle(StartCmd(RECIPE)))[:2] == [Stop, Cancel]  # NOT_CALIBRATED
+    assert m.fault_code == FaultCode.NOT_CALIBRATED
+
+
+def test_resets_home_checks_the_drift_in_a_closed_loop_cell() -> None:
+    m = machine_in(State.Fault)
+    m.closed_loop = True
+    assert HomeMove(check_drift=True) in m.handle(ResetCmd())
+    m = machine_in(State.Fault)
+    assert HomeMove(check_drift=False) in m.handle(ResetCmd())

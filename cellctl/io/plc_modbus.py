@@ -24,9 +24,9 @@ import structlog
 from cellctl.config import PlcConfig
 from cellctl.contract import (
     ALL_COMMANDS,
-    COMMAND_BLOCK_SIZE,
     CLOSED_LOOP_BLOCK_SIZE,
     CLOSED_LOOP_SCALE,
+    COMMAND_BLOCK_SIZE,
     MOTION_SCALE,
     REG_ACHIEVED_MM,
     REG_CYCLE_COUNT,

@@ -17,7 +17,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from cellctl.config import Recipe, ToolConfig
-from cellctl.record.schemas import CALIBRATION, LOG_LEVELS, SOLUTION
+from cellctl.record.schemas import CALIBRATION, LOG_LEVELS, SOLUTION, VERIFICATION
 from cellctl.solver import tool_target
 from cellctl.transform import Transform
 
@@ -29,6 +29,10 @@ HOME = "home"
 VALVE = "valve"
 TOOL_TARGET = "tool_target"
 PLATE_TARGET = "plate_target"
+#: a closed-loop cell's verification: the tool as its markers show it, and where it
+#: should be (the measured casting and the recipe's target), both in the camera frame
+TOOL_MEASURED = "tool_measured"
+TOOL_TARGET_MEASURED = "tool_target_measured"
 
 #: marker sphere diameter (m) and colours by mocap window
 MARKER_SIZE_M = 0.014
@@ -206,4 +210,9 @@ def derived_frames(topic: str, payload: Json) -> list[tuple[str, str, Transform]
         return solution_frames(payload)
     if topic == CALIBRATION:
         return calibration_frames(payload.get("calibration"))
+    if topic == VERIFICATION:
+        check = payload.get("check") or {}
+        pairs = ((TOOL_MEASURED, "T_C_R"), (TOOL_TARGET_MEASURED, "T_C_R_target"))
+        return [(CAMERA, name, t) for name, key in pairs
+                if (t := _transform(check.get(key))) is not None]
     return []

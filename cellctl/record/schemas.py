@@ -28,6 +28,11 @@ CYCLE = "/cell/cycle"
 RECIPES = "/cell/recipes"
 LOG = "/log"
 TF = "/tf"
+#: a closed-loop cell (issue 12): drift checks at home, verification windows, corrections
+DRIFT = "/closed_loop/drift"
+VERIFICATION = "/closed_loop/verification"
+CORRECTION = "/closed_loop/correction"
+CLOSED_LOOP_TOPICS = {"drift": DRIFT, "verification": VERIFICATION, "correction": CORRECTION}
 MARKERS = "/markers"
 
 MESSAGE_ENCODING = "json"
@@ -196,7 +201,7 @@ TOPICS: tuple[Topic, ...] = (
     Topic(MOCAP, "cellctl.MarkerFrame", _obj(
         {
             "cycle_id": _CYCLE_ID,
-            "window": {"enum": ["calibration", "measure"]},
+            "window": {"enum": ["calibration", "measure", "verify", "drift"]},
             "frame": _INT,
             "t_source": _NUMBER,
             "t_receive": _NUMBER,
@@ -245,8 +250,22 @@ TOPICS: tuple[Topic, ...] = (
             "result": {"enum": ["ok", "fault", "aborted"]},
             "fault": {"type": ["object", "null"]},
             "motion": {"oneOf": [_OAT, {"type": "null"}]},
+            "closed_loop": {"type": "object", "description": "a cell with tool markers: "
+                            "achieved_mm, achieved_deg, corrections, drift_mm, drift_level"},
         },
         required=("cycle_id", "result"))),
+    Topic(DRIFT, "cellctl.DriftCheck", _obj(
+        {"cycle_id": _CYCLE_ID, "check": {"type": "object", "description": "translation_mm, "
+                                          "rotation_deg, statistic, level, drift, look, frames"}},
+        required=("cycle_id", "check"))),
+    Topic(VERIFICATION, "cellctl.Verification", _obj(
+        {"cycle_id": _CYCLE_ID, "check": {"type": "object", "description": "T_C_R, T_C_V, "
+                                          "position_mm, angle_deg, within, corrections, ..."}},
+        required=("cycle_id", "check"))),
+    Topic(CORRECTION, "cellctl.Correction", _obj(
+        {"cycle_id": _CYCLE_ID, "check": {"type": "object", "description": "number, from, to "
+                                          "(O-A-T), position_mm, angle_deg"}},
+        required=("cycle_id", "check"))),
     Topic(RECIPES, "cellctl.RecipeTable", _obj(
         {
             "cycle_id": _CYCLE_ID,

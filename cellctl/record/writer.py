@@ -381,7 +381,8 @@ class Recorder:
         topic = schemas.PLC_IN if direction == "in" else schemas.PLC_OUT
         self._put(topic, {"values": dict(values)}, t_ns)
 
-    def mocap_frame(self, cycle_id: str | None, window: Literal["calibration", "measure"],
+    def mocap_frame(self, cycle_id: str | None,
+                    window: Literal["calibration", "measure", "verify", "drift"],
                     frame: int, t_source: float, t_receive: float, markers: np.ndarray, *,
                     t_ns: int | None = None) -> None:
         self._put(schemas.MOCAP, {"cycle_id": cycle_id, "window": window, "frame": int(frame),
@@ -394,6 +395,12 @@ class Recorder:
         self._put(schemas.SOLUTION, {"cycle_id": cycle_id, "valve_code": int(valve_code),
                                      "recipe": recipe, "solution": solution,
                                      "calibration": calibration}, t_ns)
+
+    def closed_loop(self, cycle_id: str | None,
+                    kind: Literal["drift", "verification", "correction"],
+                    check: dict[str, Any], *, t_ns: int | None = None) -> None:
+        """A closed-loop cell's drift check, verification or correction (issue 12)."""
+        self._put(schemas.CLOSED_LOOP_TOPICS[kind], {"cycle_id": cycle_id, "check": check}, t_ns)
 
     def calibration_result(self, cycle_id: str | None, result: dict[str, Any] | None,
                            error: str | None, *, t_ns: int | None = None) -> None:

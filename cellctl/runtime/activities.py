@@ -1,4 +1,4 @@
-"""The cell's activities: calibrate, measure, move, home, verify home.
+"""The cell's activities: calibrate, measure, move, verify, home, verify home.
 
 Each is a coroutine that drives the drivers and answers with one `states.Input` (or
 raises a `CellFault`, which the core turns into a `FaultInput`). They know neither the
@@ -6,7 +6,10 @@ machine nor the task that runs them: the core starts one per effect, cancels it 
 fault, and feeds its answer back only while it is still the current one. Drivers come in
 as the small protocols below, so a test can run an activity against fakes.
 
-Every MOVE and HOME goes through `MotionGate.send`, the one motion gate.
+Every MOVE and HOME goes through `MotionGate.send`, the one motion gate, corrective MOVEs
+too. A cell with tool markers (closed loop) labels the tool first in every window, checks
+the drift at home in the Measuring window (and after RESET's HOME), and verifies the plate
+against the casting after the move (docs/solver.md, "The closed loop").
 """
 
 from __future__ import annotations
@@ -18,17 +21,42 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Literal, Protocol
 
+import numpy as np
 import structlog
 
 from cellctl import states
 from cellctl.calibration_store import save_calibration, write_atomic
+from cellctl.closed_loop import (
+    CastingSeen,
+    DriftCheck,
+    DriftLevel,
+    corrective_motion,
+    drift_dict,
+    home_drift,
+    measure_tool,
+    verify_window,
+)
 from cellctl.config import CellConfig
 from cellctl.contract import Safety
-from cellctl.faults import CellFault, FaultCode
+from cellctl.faults import (
+    CalibrationDrift,
+    CalibrationInvalid,
+    CellFault,
+    FaultCode,
+    PositionNotReached,
+)
 from cellctl.io.mocap import MarkerFrame
 from cellctl.io.robot import Motion
 from cellctl.runtime.journal import CycleJournal, Window
-from cellctl.solver import Calibration, SolutionOutOfLimits, calibrate, solve_cycle
+from cellctl.solver import (
+    Calibration,
+    CycleSolution,
+    SolutionOutOfLimits,
+    ToolAtHome,
+    calibrate,
+    check_limits,
+    solve_cycle,
+)
 from cellctl.states import safety_fault
 from cellctl.transform import Oat, Transform
 
@@ -73,7 +101,8 @@ class MotionGate:
         self.on_sent = on_sent
         self.recording_required = recording_required
 
-    def send(self, kind: Literal["move", "home"], oat: Oat | None) -> Motion:
+    def send(self, kind: Literal["move", "home"], oat: Oat | None,
+             speed: float | None = None) -> Motion:
         if not self.plc.connected:
             raise CellFault(f"{kind.upper()} withheld: PLC not connected", FaultCode.PLC_LOST)
         live = self.plc.safety
@@ -87,7 +116,7 @@ class MotionGate:
                                 FaultCode.RECORDING_FAILED)
         if kind == "move":
             assert oat is not None
-            motion = self.robot.move(oat)
+            motion = self.robot.move(oat, speed)
         else:
             motion = self.robot.home()
         self.journal.motion(kind, oat, motion.seq)
@@ -108,13 +137,23 @@ class Activities:
         self.robot, self.mocap, self.gate, self.journal = robot, mocap, gate, journal
         self.calibration = calibration
         self.calibration_path = calibration_path
+        #: registers 112-114 of a closed-loop cell: the last verification's plate error
+        #: (mm, deg) and the last drift at home (mm); the core adds the corrections
+        self.achieved: tuple[float, float] = (0.0, 0.0)
+        self.drift_mm = 0.0
+        #: the casting as this cycle's Measuring window saw it (closed loop)
+        self._casting: CastingSeen | None = None
 
-    async def move(self, oat: Oat) -> states.Input:
-        await self.gate.send("move", oat).done
+    async def move(self, oat: Oat, corrective: bool = False) -> states.Input:
+        speed = self.cfg.verify.speed if corrective else None
+        await self.gate.send("move", oat, speed).done
         return states.MotionDone()
 
-    async def home(self) -> states.Input:
+    async def home(self, check_drift: bool = False) -> states.Input:
         await self.gate.send("home", None).done
+        if check_drift and self.calibration is not None:
+            points = await self._window("drift", *self._verify_window())
+            await self._tool_at_home(points, self.calibration)
         return states.HomeDone()
 
     async def verify_home(self) -> states.Input:
@@ -153,6 +192,9 @@ class Activities:
             raise CellFault(f"measure without recipe {valve_code} or calibration")
         sc = self.cfg.solver
         points = await self._window("measure", sc.measure_frames, sc.measure_timeout)
+        self._casting = None
+        if self.cfg.closed_loop:  # at home, before any motion: the drift, then the casting
+            points = await self._tool_at_home(points, calibration)
         recipe_dict, calibration_dict = recipe.model_dump(mode="json"), calibration.to_dict()
         try:
             solution = await asyncio.to_thread(solve_cycle, points, recipe, calibration, self.cfg)
@@ -164,7 +206,86 @@ class Activities:
                               taken=True)
         log.info("solved", oat=[round(v, 3) for v in solution.oat],
                  rms_mm=round(solution.rms_mm, 4), frames_used=solution.frames_used)
+        self._casting = _casting_seen(solution)
         return states.Measured(solution.oat)
+
+    # --- the closed loop (a cell with tool markers) ---------------------------------------
+
+    def _verify_window(self) -> tuple[int, float]:
+        """Frames and timeout of a verification or drift window."""
+        n, sc = self.cfg.verify.frames, self.cfg.solver
+        return n, sc.measure_timeout * max(1.0, n / sc.measure_frames)
+
+    async def _tool_at_home(self, points: list[Any], calibration: Calibration) -> list[Any]:
+        """The drift check on a window at home; the frames' points without the tool's.
+
+        Above the alarm level a second window looks again; only a drift both windows
+        show is CALIBRATION_DRIFT, and the calibration is then no longer in use (a new
+        CALIBRATE is needed; a RESET clears the fault, not the drift)."""
+        home = _tool_home(calibration)
+        check, rest = await self._drift_look(points, home, 1)
+        if check.level is DriftLevel.ALARM:
+            again = await self._window("drift", *self._verify_window())
+            check, _ = await self._drift_look(again, home, 2)
+            if check.level is DriftLevel.ALARM:
+                self.calibration = None
+                raise CalibrationDrift(
+                    f"calibration drift confirmed by a second look: the tool at home is "
+                    f"{check.translation_mm:.2f} mm / {check.rotation_deg:.3f} deg off the "
+                    f"calibration (statistic {check.statistic:.1f} > alarm): CALIBRATE again")
+        return rest
+
+    async def _drift_look(self, points: list[Any], home: ToolAtHome,
+                          look: int) -> tuple[DriftCheck, list[Any]]:  # fmt: skip
+        tool, rest = await asyncio.to_thread(measure_tool, points, self.cfg, home.home)
+        check = home_drift(tool, home, self.cfg)
+        self.drift_mm = check.translation_mm
+        self.journal.drift(drift_dict(check) | {"look": look, "frames": tool.frames_used})
+        level = log.info if check.level is DriftLevel.OK else log.warning
+        level("drift_checked", look=look, level=check.level.value,
+              drift_mm=round(check.translation_mm, 3), drift_deg=round(check.rotation_deg, 4),
+              statistic=round(check.statistic, 2))
+        return check, rest
+
+    async def verify(self, valve_code: int, commanded: Oat, corrections: int) -> states.Input:
+        """After DONE and `verify.settle_s` (only frames received after it count), one
+        window: the plate against the casting, within its tolerance or corrected."""
+        recipe, calibration, casting = self.cfg.recipe(valve_code), self.calibration, self._casting
+        if recipe is None or calibration is None or casting is None:
+            raise CellFault(f"verify without recipe {valve_code}, calibration or measured casting")
+        vf = self.cfg.verify
+        await asyncio.sleep(vf.settle_s)
+        points = await self._window("verify", *self._verify_window())
+        command = Transform.from_oat(*commanded)
+        seen = await asyncio.to_thread(verify_window, points, recipe, casting,
+                                       calibration.T_C_R0 @ command, self.cfg)
+        error = seen.error
+        self.achieved = (error.position_mm, error.angle_deg)
+        tol_mm, tol_deg = vf.tolerance_for(recipe)
+        within = error.within(tol_mm, tol_deg)
+        record = seen.to_dict() | {"commanded": commanded._asdict(), "corrections": corrections,
+                                   "tolerance_mm": tol_mm, "tolerance_deg": tol_deg,
+                                   "within": within}  # fmt: skip
+        self.journal.verification(record)
+        log.info("verified", position_mm=round(error.position_mm, 3),
+                 angle_deg=round(error.angle_deg, 4), within=within, corrections=corrections,
+                 casting_frames=seen.casting_frames)
+        if within:
+            return states.Verified(error.position_mm, error.angle_deg)
+        if corrections >= vf.max_corrections:
+            raise PositionNotReached(
+                f"plate {error.position_mm:.2f} mm / {error.angle_deg:.3f} deg off target "
+                f"after {corrections} corrections (tolerance {tol_mm} mm / {tol_deg} deg, "
+                f"verify.max_corrections {vf.max_corrections})")
+        corrected = corrective_motion(command, error, vf)  # PositionNotReached when too large
+        oat = corrected.to_oat()
+        try:
+            check_limits(corrected, self.cfg.limits)
+        finally:
+            self.journal.correction({"number": corrections + 1, "from": commanded._asdict(),
+                                     "to": oat._asdict(), "position_mm": error.position_mm,
+                                     "angle_deg": error.angle_deg})
+        return states.CorrectionNeeded(oat, error.position_mm, error.angle_deg)
 
     async def _window(self, window: Window, n: int,
                       timeout: float) -> list[Any]:
@@ -175,6 +296,17 @@ class Activities:
         finally:
             self.journal.close_window(frames)
         return [f.markers for f in frames]
+
+
+def _casting_seen(solution: CycleSolution) -> CastingSeen:
+    points = np.array([solution.mean_markers[k] for k in solution.labels], dtype=float)
+    return CastingSeen(solution.T_C_V, points, solution.frames_used)
+
+
+def _tool_home(calibration: Calibration) -> ToolAtHome:
+    if calibration.tool is None:  # check_matches refuses such a file; be sure anyway
+        raise CalibrationInvalid("the calibration has no tool markers at home: calibrate again")
+    return calibration.tool
 
 
 async def save_or_roll_back(result: Calibration, path: Path) -> None:

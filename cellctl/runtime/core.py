@@ -33,6 +33,7 @@ from cellctl.faults import CellFault, FaultCode
 from cellctl.io.mocap import MocapSource, open_source
 from cellctl.io.plc_modbus import (
     CommandEdge,
+    LoopFigures,
     PlcClient,
     PlcEvent,
     PlcLost,
@@ -172,7 +173,9 @@ class CellRuntime:
         self.machine = CellMachine(recipes=frozenset(cfg.recipes),
                                    calibrated=calibration is not None, safety=self.plc.safety,
                                    recording_required=rec.required, recording_ok=False,
-                                   robot_link=False, mocap_link=False)  # until looked at
+                                   robot_link=False, mocap_link=False,  # until looked at
+                                   closed_loop=cfg.closed_loop,
+                                   max_corrections=cfg.verify.max_corrections)
         self.activities = Activities(
             cfg, robot=self.robot, mocap=self.mocap, journal=self.journal,
             gate=MotionGate(self.plc, self.robot, self.journal, self._motion_sent,
@@ -370,10 +373,12 @@ class CellRuntime:
                                   on_over=self.journal.end_calibration)
             case states.Measure(valve_code):
                 self.runner.begin("measure", act.measure(valve_code))
-            case states.Move(oat):
-                self.runner.begin("move", act.move(oat))
-            case states.HomeMove():
-                self.runner.begin("home", act.home())
+            case states.Move(oat, corrective):
+                self.runner.begin("move", act.move(oat, corrective))
+            case states.Verify(valve_code, commanded, corrections):
+                self.runner.begin("verify", act.verify(valve_code, commanded, corrections))
+            case states.HomeMove(check_drift):
+                self.runner.begin("home", act.home(check_drift))
             case _:
                 raise AssertionError(f"unhandled effect {effect!r}")
 
@@ -399,7 +404,8 @@ class CellRuntime:
         """Show the machine to the PLC (and the record) when anything in the block changed."""
         m = self.machine
         block = StatusBlock(state=int(m.state), status=int(m.status), fault_code=int(m.fault_code),
-                            cycle_count=m.cycle_count & 0xFFFF, last_motion=self.last_motion)
+                            cycle_count=m.cycle_count & 0xFFFF, last_motion=self.last_motion,
+                            loop=self._loop_figures())
         if block == self._status:
             return
         self._status = block
@@ -407,6 +413,13 @@ class CellRuntime:
         if self.on_status is not None:
             self.on_status(block)
         self.journal.plc_out(block)
+
+    def _loop_figures(self) -> LoopFigures | None:
+        """Registers 112-115, only in a cell with tool markers (else the block stays 12)."""
+        if not self.cfg.closed_loop:
+            return None
+        act = self.activities
+        return LoopFigures(*act.achieved, act.drift_mm, self.machine.corrections)
 
     # --- recipe reload: a new table between runs, never inside one ---------------------------
 

@@ -34,14 +34,15 @@ from cellctl.transform import Oat
 log = structlog.get_logger()
 
 #: cycle phases, as the summary names them
-PHASES = {State.Measuring: "measure", State.Moving: "move", State.AwaitingWeld: "weld",
-          State.Reset: "home"}
+PHASES = {State.Measuring: "measure", State.Moving: "move", State.Verifying: "verify",
+          State.AwaitingWeld: "weld", State.Reset: "home"}
 #: the cycle and calibration numbers, next to the calibration in the state dir
 SEQUENCE_FILE = "sequence.json"
 
 RunKind = Literal["cycle", "calibration"]
 Result = Literal["ok", "fault", "aborted"]
-Window = Literal["calibration", "measure"]
+#: verify: a closed-loop cell's verification window; drift: a second look at home
+Window = Literal["calibration", "measure", "verify", "drift"]
 
 
 def stamp(t: float | None = None) -> str:
@@ -123,6 +124,8 @@ class OpenCycle:
     phase_t: float = 0.0
     motion: Oat | None = None
     solution: dict[str, Any] | None = None
+    #: a closed-loop cell: the last verification's plate error, corrections, the drift
+    closed_loop: dict[str, Any] | None = None
     result: Result | None = None
     fault: dict[str, Any] | None = None
     ended: float | None = None
@@ -151,6 +154,7 @@ class OpenCycle:
                 self.ended, UTC).isoformat(),
             "phases": {k: round(v, 4) for k, v in self.phases.items()},
             "result": self.result, "fault": self.fault, "motion": self.motion,
+            **({} if self.closed_loop is None else {"closed_loop": self.closed_loop}),
             "duration_s": None if self.duration is None else round(self.duration, 4),
         }
 
@@ -369,6 +373,26 @@ class CycleJournal:
         self.recorder.solution(self.run_id, valve_code, recipe, solution, calibration)
         if taken and self.cycle is not None:
             self.cycle.solution = solution
+
+    def drift(self, check: dict[str, Any]) -> None:
+        """A drift check at home (closed loop): on /closed_loop/drift and in the cycle."""
+        self.recorder.closed_loop(self.run_id, "drift", check)
+        self._loop_figures(drift_mm=check["translation_mm"], drift_level=check["level"])
+
+    def verification(self, result: dict[str, Any]) -> None:
+        """A verification window's verdict: on /closed_loop/verification and in the cycle."""
+        self.recorder.closed_loop(self.run_id, "verification", result)
+        self._loop_figures(achieved_mm=result["position_mm"], achieved_deg=result["angle_deg"],
+                           corrections=result["corrections"])
+
+    def correction(self, correction: dict[str, Any]) -> None:
+        """A corrective MOVE about to go through the motion gate: /closed_loop/correction."""
+        self.recorder.closed_loop(self.run_id, "correction", correction)
+        self._loop_figures(corrections=correction["number"])
+
+    def _loop_figures(self, **figures: Any) -> None:
+        if self.cycle is not None:
+            self.cycle.closed_loop = (self.cycle.closed_loop or {}) | figures
 
     def calibration_result(self, result: dict[str, Any] | None, error: str | None) -> None:
         self._result_recorded = True
