@@ -403,7 +403,7 @@ def test_cellctl_sim_plc_serves_until_sigterm() -> None:
 def test_contract_values_are_the_wire_contracts() -> None:
     assert [(s.name, int(s)) for s in contract.State] == [
         ("Idle", 0), ("Calibrated", 1), ("Measuring", 2), ("Moving", 3), ("AwaitingWeld", 4),
-        ("Reset", 5), ("Fault", 9)]
+        ("Reset", 5), ("Verifying", 6), ("Fault", 9)]
     assert [(b.name, int(b)) for b in contract.StatusBit] == [
         ("READY", 1), ("BUSY", 2), ("IN_POSITION", 4), ("FAULT", 8), ("CALIBRATED", 16),
         ("RECORDING_OK", 32), ("ROBOT_LINK_OK", 64), ("MOCAP_LINK_OK", 128)]
@@ -414,6 +414,23 @@ def test_contract_values_are_the_wire_contracts() -> None:
     assert [Safety(*b).to_register() for b in ((1, 0, 0), (0, 1, 0), (0, 0, 1))] == [1, 2, 4]
     assert (contract.REG_PLC_HEARTBEAT, contract.REG_PC_HEARTBEAT,
             contract.REG_COMMAND_ACK, contract.REG_LAST_MOTION) == (3, 3, 5, 6)
+    assert (contract.REG_ACHIEVED_MM, contract.REG_ACHIEVED_DEG, contract.REG_DRIFT_MM,
+            contract.REG_CORRECTIONS, contract.CLOSED_LOOP_BLOCK_SIZE) == (12, 13, 14, 15, 16)
+
+
+def test_a_closed_loop_block_is_16_registers_unsigned_and_saturating() -> None:
+    from cellctl.io.plc_modbus import LoopFigures
+
+    open_loop = StatusBlock(state=4).to_registers(1, 0)
+    assert len(open_loop) == 12
+    block = StatusBlock(state=6, loop=LoopFigures(0.4567, 0.1234, 1.25, 2))
+    regs = block.to_registers(1, 0)
+    assert len(regs) == 16 and regs[:12] == StatusBlock(state=6).to_registers(1, 0)
+    assert regs[12:] == [46, 123, 125, 2]  # 0.01 mm, 0.001 deg, 0.01 mm, count
+    assert StatusBlock.from_registers(regs).loop == LoopFigures(0.46, 0.123, 1.25, 2)
+    assert StatusBlock.from_registers(open_loop).loop is None
+    huge = StatusBlock(loop=LoopFigures(1e9, float("inf"), -3.0, 70000)).to_registers(0, 0)
+    assert huge[12:] == [65535, 65535, 0, 65535]
 
 
 #: module-level names that belong to the contract module alone
