@@ -26,7 +26,7 @@ from cellctl.io.plc_modbus import StatusBlock
 from cellctl.runtime import CellRuntime
 from cellctl.sim.mocap import MocapSim
 from cellctl.sim.plc import PlcSim
-from cellctl.sim.robot import RobotSim
+from cellctl.sim.robot import RobotErrorModel, RobotSim
 from cellctl.sim.scene import Scene
 from cellctl.solver import tool_target
 from cellctl.states import State
@@ -96,12 +96,18 @@ class Sims:
 
     @classmethod
     async def start(cls, cfg: CellConfig, *, seed: int = 0,
-                    speed_scale: float = DEMO_SPEED_SCALE, rate_hz: float = 100.0) -> Sims:
+                    speed_scale: float = DEMO_SPEED_SCALE, rate_hz: float = 100.0,
+                    robot_error: RobotErrorModel | None = None) -> Sims:
+        """A cell with tool markers gets a PLC mapping 16 status registers and a scene
+        whose rod and tool markers follow the robot where it really is; `robot_error`:
+        an honest robot (None: a perfect one)."""
         plc = PlcSim(unit_id=cfg.plc.unit_id, command_base=cfg.plc.command_base,
-                     status_base=cfg.plc.status_base)
-        robot = RobotSim(speed_scale=speed_scale, home_speed=cfg.robot.home_speed)
+                     status_base=cfg.plc.status_base, closed_loop=cfg.closed_loop)
+        robot = RobotSim(speed_scale=speed_scale, home_speed=cfg.robot.home_speed,
+                         error=robot_error)
         scene = Scene(rod=cfg.calibration.rod, sigma=cfg.solver.marker_sigma,
-                      rod_visible=False, valve_visible=False)
+                      rod_visible=False, valve_visible=False, tool=cfg.tool.markers,
+                      follow=(lambda: robot.pose) if cfg.closed_loop else None)
         mocap = MocapSim(scene, rate_hz=rate_hz, seed=seed)
         await plc.start()
         await robot.start()
@@ -383,9 +389,11 @@ class SimCell:
 @contextlib.asynccontextmanager
 async def sim_cell(base: CellConfig, *, state_dir: Path, log_dir: Path, seed: int = 0,
                    speed_scale: float = DEMO_SPEED_SCALE, rate_hz: float = 100.0,
-                   say: Callable[[str], None] = print) -> AsyncIterator[SimCell]:
+                   say: Callable[[str], None] = print,
+                   robot_error: RobotErrorModel | None = None) -> AsyncIterator[SimCell]:
     """The whole simulated cell, up; closed (controller first) on exit."""
-    sims = await Sims.start(base, seed=seed, speed_scale=speed_scale, rate_hz=rate_hz)
+    sims = await Sims.start(base, seed=seed, speed_scale=speed_scale, rate_hz=rate_hz,
+                            robot_error=robot_error)
     cfg = sims.config(base)
     runtime = CellRuntime(cfg, state_dir=state_dir, log_dir=log_dir)
     try:

@@ -1,0 +1,166 @@
+"""The closed loop end to end (issue 12): the controller in this process against the PLC,
+robot and motion-capture simulators over loopback, with tool markers and an honest robot."""
+
+from __future__ import annotations
+
+import asyncio
+from collections.abc import AsyncIterator
+from pathlib import Path
+
+import pytest
+
+from cellctl.config import CellConfig, example_config_path, load_config
+from cellctl.contract import CLOSED_LOOP_BLOCK_SIZE, STATUS_BLOCK_SIZE, Command, StatusBit
+from cellctl.demo import SimCell, sim_cell
+from cellctl.faults import FaultCode
+from cellctl.record import schemas
+from cellctl.record.reader import RecordingReader
+from cellctl.sim.robot import RobotErrorModel
+from cellctl.states import State
+from cellctl.transform import Transform
+
+pytestmark = pytest.mark.slow
+
+RECIPE = 103
+#: a scalene layout of about 250 mm on the flange, as bench/closed_loop.py's
+TOOL = {"T1": (-120.0, -40.0, 50.0), "T2": (130.0, -25.0, 50.0), "T3": (15.0, 110.0, 50.0),
+        "T4": (-40.0, 45.0, 110.0)}  # fmt: skip
+
+
+def cell_config(tool: bool) -> CellConfig:
+    """The reference cell, fast, with (or without) the tool markers."""
+    cfg = load_config(example_config_path(), log_warnings=False)
+    markers = CellConfig.model_validate({"tool": {"markers": TOOL}}).tool.markers if tool else None
+    return cfg.model_copy(update={
+        "tool": cfg.tool.model_copy(update={"markers": markers}),
+        "solver": cfg.solver.model_copy(update={"calibration_frames": 40}),
+        "verify": cfg.verify.model_copy(update={"settle_s": 0.1, "frames": 30, "speed": 50.0}),
+        "robot": cfg.robot.model_copy(update={"speed": 1000.0, "home_speed": 1000.0}),
+    })
+
+
+async def run_cell(tmp_path: Path, cfg: CellConfig,
+                   error: RobotErrorModel | None) -> AsyncIterator[SimCell]:  # fmt: skip
+    async with sim_cell(cfg, state_dir=tmp_path / "state", log_dir=tmp_path / "logs",
+                        speed_scale=1.0, rate_hz=200.0, say=lambda _: None,
+                        robot_error=error) as c:
+        yield c
+
+
+@pytest.fixture
+async def honest(tmp_path: Path) -> AsyncIterator[SimCell]:
+    async for c in run_cell(tmp_path, cell_config(True), RobotErrorModel(seed=4)):
+        yield c
+
+
+def moves(cell: SimCell) -> list[str]:
+    return cell.sims.motions("MOVE")
+
+
+def recorded(cell: SimCell, topic: str) -> list[dict[str, object]]:
+    path = cell.runtime.recording
+    assert path is not None
+    return [m.json() for m in RecordingReader(path, topics=[topic])]
+
+
+def status_writes(cell: SimCell) -> set[int]:
+    """The register counts of cellctl's FC16 writes of the status block."""
+    base = cell.sims.plc.status_base
+    return {count for fc, address, count in cell.sims.plc.requests
+            if fc == 16 and address == base}
+
+
+async def test_corrections_converge_with_the_honest_robot(honest: SimCell) -> None:
+    op, robot = honest.operator, honest.sims.robot
+    await op.calibrate()
+    recipe = honest.cfg.recipes[RECIPE]
+    report = await op.cycle(1, 1, RECIPE)
+    assert report.ok, report.note
+    # against the truth: far better than the robot's own 1-2 mm
+    assert report.error_mm is not None and report.error_mm < 0.8
+    block = honest.sims.plc.status()
+    assert block.loop is not None and block.state == State.Calibrated
+    corrections = block.loop.corrections
+    lines = moves(honest)
+    assert 1 <= corrections <= honest.cfg.verify.max_corrections
+    assert len(lines) == 1 + corrections
+    assert all(float(ln.split()[8]) == honest.cfg.verify.speed for ln in lines[1:])
+    tol_mm, tol_deg = honest.cfg.verify.tolerance_for(recipe)
+    assert block.loop.achieved_mm <= tol_mm and block.loop.achieved_deg <= tol_deg
+    assert status_writes(honest) == {CLOSED_LOOP_BLOCK_SIZE}
+    assert not robot.moving
+    # the record: each window, each correction, the drift, and the cycle's figures
+    await asyncio.to_thread(honest.runtime.recorder.drain)
+    checks = [m["check"] for m in recorded(honest, schemas.VERIFICATION)]
+    assert len(checks) == corrections + 1 and checks[-1]["within"] is True
+    assert len(recorded(honest, schemas.CORRECTION)) == corrections
+    drifts = [m["check"] for m in recorded(honest, schemas.DRIFT)]
+    assert drifts and drifts[0]["level"] in ("ok", "warning")
+    windows = {m["window"] for m in recorded(honest, schemas.MOCAP)}
+    assert {"measure", "verify"} <= windows
+    cycle = recorded(honest, schemas.CYCLE)[-1]
+    assert cycle["closed_loop"]["corrections"] == corrections  # type: ignore[index]
+    assert "verify" in cycle["phases"]  # type: ignore[operator]
+    tf = {t["child_frame_id"] for m in recorded(honest, schemas.TF)
+          for t in m["transforms"]}  # type: ignore[attr-defined]
+    assert {"tool_measured", "tool_target_measured"} <= tf
+
+
+async def test_a_robot_that_lands_anywhere_is_position_not_reached(tmp_path: Path) -> None:
+    wild = RobotErrorModel(seed=2, max_mm=0.1, max_deg=0.05, repeatability_mm=1.5)
+    async for cell in run_cell(tmp_path, cell_config(True), wild):
+        op, plc = cell.operator, cell.sims.plc
+        await op.calibrate()
+        await op.ready()
+        op.place_casting(cell.cfg.recipes[RECIPE])
+        plc.set_valve_code(RECIPE)
+        seen: set[int] = set()
+
+        async def watch() -> None:
+            while True:
+                seen.add(plc.status().status)
+                await asyncio.sleep(0.002)
+
+        watcher = asyncio.create_task(watch())
+        await plc.command(Command.START)
+        block = await op.in_state(State.Fault)
+        watcher.cancel()
+        assert block.fault_code == FaultCode.POSITION_NOT_REACHED
+        assert not any(s & StatusBit.IN_POSITION for s in seen), "nothing welded"
+        assert any(ln.startswith("STOP ") for _, ln in cell.sims.robot.received)
+        assert 1 <= len(moves(cell)) <= 1 + cell.cfg.verify.max_corrections
+
+
+async def test_a_bumped_camera_is_calibration_drift_before_any_motion(honest: SimCell) -> None:
+    op, plc, scene = honest.operator, honest.sims.plc, honest.sims.scene
+    await op.calibrate()
+    scene.T_C_R0 = Transform.from_rpy(3.0, -2.0, 0.0, 0.0, 0.0, 0.3) @ scene.T_C_R0
+    await op.ready()
+    op.place_casting(honest.cfg.recipes[RECIPE])
+    plc.set_valve_code(RECIPE)
+    await plc.command(Command.START)
+    block = await op.in_state(State.Fault)
+    assert block.fault_code == FaultCode.CALIBRATION_DRIFT
+    assert moves(honest) == [], "no motion before the drift check"
+    assert not block.status & (StatusBit.CALIBRATED | StatusBit.READY)
+    assert block.loop is not None and block.loop.drift_mm > 2.0
+    # RESET clears the fault, not the drift: home, Idle, READY 0 until CALIBRATE
+    await plc.command(Command.RESET)
+    block = await op.in_state(State.Idle)
+    assert block.fault_code == 0 and not block.status & (StatusBit.CALIBRATED | StatusBit.READY)
+    await op.calibrate()
+    assert op.status.status & StatusBit.READY
+
+
+async def test_a_cell_without_tool_markers_writes_12_registers_and_is_unchanged(
+        tmp_path: Path) -> None:  # fmt: skip
+    async for cell in run_cell(tmp_path, cell_config(False), None):
+        await cell.operator.calibrate()
+        report = await cell.operator.cycle(1, 1, RECIPE)
+        assert report.ok, report.note
+        assert status_writes(cell) == {STATUS_BLOCK_SIZE}
+        assert len(moves(cell)) == 1 and cell.sims.plc.status().loop is None
+        await asyncio.to_thread(cell.runtime.recorder.drain)
+        states = [m["dest"] for m in recorded(cell, schemas.TRANSITION)]
+        assert "Verifying" not in states
+        assert not recorded(cell, schemas.VERIFICATION) and not recorded(cell, schemas.DRIFT)
