@@ -4,6 +4,7 @@ robot and motion-capture simulators over loopback, with tool markers and an hone
 from __future__ import annotations
 
 import asyncio
+import contextlib
 from collections.abc import AsyncIterator
 from pathlib import Path
 
@@ -39,17 +40,15 @@ def cell_config(tool: bool) -> CellConfig:
     })
 
 
-async def run_cell(tmp_path: Path, cfg: CellConfig,
-                   error: RobotErrorModel | None) -> AsyncIterator[SimCell]:  # fmt: skip
-    async with sim_cell(cfg, state_dir=tmp_path / "state", log_dir=tmp_path / "logs",
-                        speed_scale=1.0, rate_hz=200.0, say=lambda _: None,
-                        robot_error=error) as c:
-        yield c
+def run_cell(tmp_path: Path, cfg: CellConfig,
+             error: RobotErrorModel | None) -> contextlib.AbstractAsyncContextManager[SimCell]:
+    return sim_cell(cfg, state_dir=tmp_path / "state", log_dir=tmp_path / "logs",
+                    speed_scale=1.0, rate_hz=200.0, say=lambda _: None, robot_error=error)
 
 
 @pytest.fixture
 async def honest(tmp_path: Path) -> AsyncIterator[SimCell]:
-    async for c in run_cell(tmp_path, cell_config(True), RobotErrorModel(seed=4)):
+    async with run_cell(tmp_path, cell_config(True), RobotErrorModel(seed=4)) as c:
         yield c
 
 
@@ -108,7 +107,7 @@ async def test_corrections_converge_with_the_honest_robot(honest: SimCell) -> No
 
 async def test_a_robot_that_lands_anywhere_is_position_not_reached(tmp_path: Path) -> None:
     wild = RobotErrorModel(seed=2, max_mm=0.1, max_deg=0.05, repeatability_mm=1.5)
-    async for cell in run_cell(tmp_path, cell_config(True), wild):
+    async with run_cell(tmp_path, cell_config(True), wild) as cell:
         op, plc = cell.operator, cell.sims.plc
         await op.calibrate()
         await op.ready()
@@ -154,7 +153,7 @@ async def test_a_bumped_camera_is_calibration_drift_before_any_motion(honest: Si
 
 async def test_a_cell_without_tool_markers_writes_12_registers_and_is_unchanged(
         tmp_path: Path) -> None:  # fmt: skip
-    async for cell in run_cell(tmp_path, cell_config(False), None):
+    async with run_cell(tmp_path, cell_config(False), None) as cell:
         await cell.operator.calibrate()
         report = await cell.operator.cycle(1, 1, RECIPE)
         assert report.ok, report.note
