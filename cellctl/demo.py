@@ -32,12 +32,20 @@ from cellctl.solver import tool_target
 from cellctl.states import State
 from cellctl.transform import Oat, Transform
 
-FaultKind = Literal["estop", "robot-error", "lost-markers"]
+FaultKind = Literal["estop", "robot-error", "lost-markers", "drift"]
 FAULTS: dict[str, tuple[int, str]] = {  # kind -> (fault code expected, what the demo does)
     "estop": (1, "E-stop pressed while the robot moves"),
     "robot-error": (5, "robot answers the MOVE with ERR"),
     "lost-markers": (8, "casting markers hidden from the cameras"),
+    "drift": (15, "the camera is bumped between cycles (closed loop)"),
 }
+#: the demo's tool layout: four balls on the flange, scalene, about 250 mm across, in the
+#: tool frame {R} (mm); bench/closed_loop.py measures the same layout
+DEMO_TOOL: dict[str, tuple[float, float, float]] = {
+    "T1": (-120.0, -40.0, 50.0), "T2": (130.0, -25.0, 50.0), "T3": (15.0, 110.0, 50.0),
+    "T4": (-40.0, 45.0, 110.0)}  # fmt: skip
+#: the camera bump of `--fault drift`: 3 mm and 0.3 degree (T_C_C' in the camera frame)
+DEMO_BUMP = Transform.from_rpy(3.0, -2.0, 0.0, 0.0, 0.0, 0.3)
 #: motions this much faster than configured, so that a demo cycle takes about a second
 DEMO_SPEED_SCALE = 20.0
 #: how long one operator step may take before the demo calls the cycle failed (s)
@@ -73,6 +81,14 @@ def state_text(state: int) -> str:
         return f"{State(state).name} ({state})"
     except ValueError:
         return f"unknown state {state}"
+
+
+def with_tool_markers(base: CellConfig,
+                      layout: dict[str, tuple[float, float, float]] | None = None) -> CellConfig:
+    """`base` as a closed-loop cell: with `[tool.markers]` (default `DEMO_TOOL`)."""
+    tool = CellConfig.model_validate({"tool": {"markers": layout or DEMO_TOOL}}).tool
+    return base.model_copy(update={"tool": base.tool.model_copy(
+        update={"markers": tool.markers})})
 
 
 def point_at(base: CellConfig, plc_port: int, robot_port: int, mocap_port: int) -> CellConfig:
@@ -154,8 +170,14 @@ class CycleReport:
     recipe: str
     ok: bool = False
     motion: Oat | None = None
+    #: the final error against the truth (after the corrections in a closed-loop cell)
     error_mm: float | None = None
     error_deg: float | None = None
+    #: closed loop: the error after the first move, the corrections, the drift at home
+    first_mm: float | None = None
+    first_deg: float | None = None
+    corrections: int | None = None
+    drift_mm: float | None = None
     seconds: float | None = None
     fault_code: int = 0
     injected: str | None = None
@@ -271,6 +293,8 @@ class Operator:
                 robot.inject("err", code=17, text="joint 3 soft limit")
             elif fault == "lost-markers":
                 self.sims.scene.valve_visible = False
+            elif fault == "drift":
+                self.sims.scene.T_C_R0 = DEMO_BUMP @ self.sims.scene.T_C_R0
             plc.set_valve_code(valve_code)
             t_start = time.monotonic()
             await plc.command(Command.START)
@@ -283,12 +307,24 @@ class Operator:
             moves = self.sims.motions()[moves_before:]
             report.motion = parse_move(moves[0]) if moves else None
             self._say(what, f"measured, MOVE TRANS({_oat_text(report.motion)})")
+            block = await self.in_state(State.Verifying, State.AwaitingWeld, State.Fault)
+            if block.state == State.Verifying:
+                report.first_mm, report.first_deg = self.ideal_motion(recipe).distance_to(
+                    robot.pose)
+                self._say(what, f"DONE, verifying: error after the first move "
+                          f"{report.first_mm:.2f} mm / {report.first_deg:.3f} deg against the "
+                          "truth")
             block = await self.in_state(State.AwaitingWeld, State.Fault)
             if block.state == State.Fault:
                 raise RuntimeError(f"fault {fault_text(block.fault_code)} while moving")
             report.error_mm, report.error_deg = self.ideal_motion(recipe).distance_to(robot.pose)
+            loop = ""
+            if block.loop is not None:
+                report.corrections, report.drift_mm = block.loop.corrections, block.loop.drift_mm
+                loop = (f" after {report.corrections} correction(s) (drift at home "
+                        f"{report.drift_mm:.2f} mm)")
             self._say(what, f"IN_POSITION, error {report.error_mm:.2f} mm / "
-                      f"{report.error_deg:.3f} deg against the truth (tolerance "
+                      f"{report.error_deg:.3f} deg against the truth{loop} (tolerance "
                       f"{recipe.tolerance:g} mm); WELD_DONE")
             count = block.cycle_count
             await plc.command(Command.WELD_DONE)
@@ -336,6 +372,11 @@ class Operator:
         block = await self.until(lambda b: b.state != State.Fault, "leaving Fault")
         block = await self.until(lambda b: b.state in (State.Idle, State.Fault) or bool(
             b.status & StatusBit.READY), "READY after RESET")
+        if fault == "drift" and block.state == State.Idle:
+            # a RESET clears the fault, not the drift: CALIBRATED 0 until a new CALIBRATE
+            self._say(what, "Idle, not calibrated: the drift needs a new calibration")
+            block = await self.calibrate()
+            block = await self.until(lambda b: bool(b.status & StatusBit.READY), "READY")
         home_error, _ = Transform.identity().distance_to(robot.pose)
         report.ok = (report.fault_code == expected and block.state == State.Calibrated
                      and home_error < 1.0 and (stopped or not moves))
@@ -360,8 +401,10 @@ def _oat_text(oat: Oat | None) -> str:
 
 def summary_table(reports: list[CycleReport]) -> list[str]:
     """The demo's closing table, one line a cycle."""
+    loop = any(r.corrections is not None for r in reports)
+    extra = f"  {'1st mm':>6}  {'corr':>4}  {'drift':>5}" if loop else ""
     lines = [f"{'cycle':>5}  {'valve':>5}  {'recipe':<6}  {'TRANS x y z (mm) o a t (deg)':<46}"
-             f"  {'err mm':>6}  {'err deg':>7}  {'time s':>6}  result"]
+             f"{extra}  {'err mm':>6}  {'err deg':>7}  {'time s':>6}  result"]
     for r in reports:
         err_mm = "-" if r.error_mm is None else f"{r.error_mm:.2f}"
         err_deg = "-" if r.error_deg is None else f"{r.error_deg:.3f}"
@@ -371,8 +414,16 @@ def summary_table(reports: list[CycleReport]) -> list[str]:
                 "recovered" if r.ok else "NOT as expected")
         else:
             result = "ok" if r.ok else f"FAILED: {r.note}"
+        if loop:
+            first = "-" if r.first_mm is None else f"{r.first_mm:.2f}"
+            corr = "-" if r.corrections is None else str(r.corrections)
+            drift = "-" if r.drift_mm is None else f"{r.drift_mm:.2f}"
+            columns = f"  {first:>6}  {corr:>4}  {drift:>5}"
+        else:
+            columns = ""
         lines.append(f"{r.number:>5}  {r.valve_code:>5}  {r.recipe:<6}  "
-                     f"{_oat_text(r.motion):<46}  {err_mm:>6}  {err_deg:>7}  {secs:>6}  {result}")
+                     f"{_oat_text(r.motion):<46}{columns}  {err_mm:>6}  {err_deg:>7}  {secs:>6}"
+                     f"  {result}")
     return lines
 
 

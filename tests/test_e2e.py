@@ -179,10 +179,14 @@ async def test_kill_9_mid_cycle_then_restart_waits_for_reset(
     assert not reader.report.closed and not reader.report.damaged
 
 
-@pytest.mark.parametrize("fault", [None, "estop", "robot-error", "lost-markers"])
+@pytest.mark.parametrize("fault", [None, "estop", "robot-error", "lost-markers", "drift",
+                                   "open-loop"])
 def test_demo_command(fault: str | None, tmp_path: Path) -> None:
+    """The closed-loop reference cell (tool markers, honest robot), or `--open-loop`."""
     args = [*CELLCTL, "demo", "--cycles", "2", "--logs", str(tmp_path)]
-    if fault:
+    if fault == "open-loop":
+        args.append("--open-loop")
+    elif fault:
         args += ["--fault", fault]
     done = subprocess.run(args, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stdout + done.stderr
@@ -190,11 +194,16 @@ def test_demo_command(fault: str | None, tmp_path: Path) -> None:
     assert "demo OK" in out and "cycle 2/2" in out
     table = [ln for ln in out.splitlines() if ln.startswith(("    1 ", "    2 "))]
     assert len(table) == 2
-    if fault:
+    if fault and fault != "open-loop":
         assert "injected" in table[1] and "recovered" in table[1]
         assert "FAULT: state Fault (9), fault " in out and "RESET" in out
         if fault == "robot-error":  # the fault's name and the robot's own reason
             assert "fault ROBOT_ERROR (5), robot said ERR 17 joint 3 soft limit" in out
+        if fault == "drift":  # before any motion; then calibrated again
+            assert "fault CALIBRATION_DRIFT (15)" in out and "no MOVE was sent" in out
     else:
         assert all(ln.rstrip().endswith("ok") for ln in table)
+    # closed loop: the error after the first move and after the corrections, the drift
+    assert ("error after the first move" in out) == (fault != "open-loop")
+    assert ("Verifying" in out or "verifying" in out) == (fault != "open-loop")
     assert list(tmp_path.glob("*.mcap"))

@@ -2,11 +2,15 @@
 
 PLC, robot and motion-capture simulators start on loopback (free ports), the controller
 runs on the reference cell (examples/cell.toml, shipped in the package) pointed at them,
-and the simulated PLC drives it as an operator would. Each phase prints one line; a
-table closes the run with, per cycle, the motion sent, the positioning error against the
-simulated truth and the cycle time. `--fault` takes one cycle down the fault path and
-back (RESET). Exit 1 when a cycle fails; Ctrl-C or SIGTERM stop it cleanly (the
-recording is closed) with exit 130 or 143.
+and the simulated PLC drives it as an operator would. By default the cell has tool
+markers (closed loop) and the robot is honest (a seeded 1-2 mm absolute error):
+each cycle prints the error after the first move, after the corrections, and the drift
+at home; `--open-loop` runs the same cell and robot without tool markers. Each phase
+prints one line; a table closes the run with, per cycle, the motion sent, the positioning
+error against the simulated truth and the cycle time. `--fault` takes one cycle down the
+fault path and back (RESET; `drift` bumps the simulated camera, then calibrates again).
+Exit 1 when a cycle fails; Ctrl-C or SIGTERM stop it cleanly (the recording is closed)
+with exit 130 or 143.
 """
 
 from __future__ import annotations
@@ -32,9 +36,11 @@ from cellctl.demo import (
     sim_cell,
     summary_table,
     tolerance_text,
+    with_tool_markers,
 )
 from cellctl.logs import configure_logging
 from cellctl.runtime import stamp
+from cellctl.sim.robot import RobotErrorModel
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -44,7 +50,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--fault", choices=sorted(FAULTS),
                         help="take one cycle down this fault path, then RESET")
     parser.add_argument("--seed", type=argtypes.non_negative_int, default=0,
-                        help="seed of the casting poses and the marker noise (default 0)")
+                        help="seed of the casting poses, the marker noise and the robot's "
+                        "error (default 0)")
+    parser.add_argument("--open-loop", action="store_true",
+                        help="the same cell and honest robot without tool markers: one MOVE, "
+                        "no verification, no correction")
 
 
 def _logs_problem(logs: Path) -> str | None:
@@ -68,7 +78,11 @@ def run(args: argparse.Namespace) -> int:
     if problem:
         print(f"cellctl demo: {problem}", file=sys.stderr)
         return 2
-    return asyncio.run(demo(args.cycles, args.logs, args.fault, args.seed))
+    if args.fault == "drift" and args.open_loop:
+        print("cellctl demo: --fault drift needs the tool markers: drop --open-loop",
+              file=sys.stderr)
+        return 2
+    return asyncio.run(demo(args.cycles, args.logs, args.fault, args.seed, args.open_loop))
 
 
 async def _run_cycles(cell: SimCell, cycles: int, fault: FaultKind | None,
@@ -86,7 +100,8 @@ async def _run_cycles(cell: SimCell, cycles: int, fault: FaultKind | None,
             n, cycles, code, fault if n == fault_at else None))
 
 
-async def demo(cycles: int, logs: Path, fault: FaultKind | None, seed: int) -> int:
+async def demo(cycles: int, logs: Path, fault: FaultKind | None, seed: int,
+               open_loop: bool = False) -> int:
     """Run the demo; Ctrl-C or SIGTERM stops it cleanly and the exit code is 128 + the
     signal number. A signal cancels the cycles only, never the controller's close, so
     the recording always gets its footer."""
@@ -109,8 +124,11 @@ async def demo(cycles: int, logs: Path, fault: FaultKind | None, seed: int) -> i
             tempfile.TemporaryDirectory(prefix="cellctl-demo-") as state:
         configure_logging("info", json=True, stream=stream)
         base = load_config(reference_config_path(), log_warnings=False)
+        if not open_loop:
+            base = with_tool_markers(base)
         try:
-            async with sim_cell(base, state_dir=Path(state), log_dir=logs, seed=seed) as cell:
+            async with sim_cell(base, state_dir=Path(state), log_dir=logs, seed=seed,
+                                robot_error=RobotErrorModel(seed=seed)) as cell:
                 recording = cell.runtime.recording
                 if not stopped_by:  # a signal during start-up: straight to the close
                     work = asyncio.create_task(_run_cycles(cell, cycles, fault, reports))
@@ -128,8 +146,13 @@ async def demo(cycles: int, logs: Path, fault: FaultKind | None, seed: int) -> i
     ok = len(reports) == cycles and all(r.ok for r in reports)
     errors = [r.error_mm for r in reports if r.error_mm is not None]
     if errors:
-        print(f"positioning error: mean {np.mean(errors):.2f} mm, max {max(errors):.2f} mm "
-              f"(the recipes' tolerance: {tolerance_text(base)})")
+        print(f"positioning error{'' if open_loop else ' after the corrections'}: mean "
+              f"{np.mean(errors):.2f} mm, max {max(errors):.2f} mm (the recipes' tolerance: "
+              f"{tolerance_text(base)})")
+    firsts = [r.first_mm for r in reports if r.first_mm is not None]
+    if firsts:
+        print(f"error after the first move (what an open-loop cell would weld): mean "
+              f"{np.mean(firsts):.2f} mm, max {max(firsts):.2f} mm")
     print(f"recording: {recording} (cellctl info / cellctl replay read it); "
           f"log: {log_file}")
     if stopped_by:
