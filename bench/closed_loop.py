@@ -46,14 +46,14 @@ from cellctl.closed_loop import (
     tool_errors_batch,
 )
 from cellctl.config import CellConfig, Recipe, VerifyConfig, example_config_path, load_config
+from cellctl.demo import DEMO_TOOL, with_tool_markers
 from cellctl.registration import FloatArray, register_batch
 from cellctl.sim.robot import RobotErrorModel
 from cellctl.sim.scene import DEFAULT_HOME
 from cellctl.solver import motions_batch, tool_target
 from cellctl.transform import Transform, rotations_from_vectors
 
-TOOL = {"T1": (-120.0, -40.0, 50.0), "T2": (130.0, -25.0, 50.0), "T3": (15.0, 110.0, 50.0),
-        "T4": (-40.0, 45.0, 110.0)}  # fmt: skip
+TOOL = DEMO_TOOL  # the demo's layout, about 250 mm
 ROBOT = {"max_mm": 2.0, "max_deg": 0.5, "repeatability_mm": 0.03}
 SIGMAS = (0.4, 0.2)
 CAL_FRAMES = 100
@@ -62,11 +62,9 @@ TARGET_MM, TARGET_DEG = 0.5, 0.12
 
 
 def reference_cell(frames: int) -> CellConfig:
-    base = load_config(example_config_path(), log_warnings=False)
-    tool = base.tool.model_copy(update={"markers": CellConfig.model_validate(
-        {"tool": {"markers": TOOL}}).tool.markers})  # fmt: skip
+    base = with_tool_markers(load_config(example_config_path(), log_warnings=False), TOOL)
     verify = base.verify.model_copy(update={"frames": frames})
-    return base.model_copy(update={"tool": tool, "verify": verify})
+    return base.model_copy(update={"verify": verify})
 
 
 def seen(rng: np.random.Generator, model: FloatArray, rot: FloatArray, trans: FloatArray,

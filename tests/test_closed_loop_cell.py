@@ -12,7 +12,7 @@ import pytest
 
 from cellctl.config import CellConfig, example_config_path, load_config
 from cellctl.contract import CLOSED_LOOP_BLOCK_SIZE, STATUS_BLOCK_SIZE, Command, StatusBit
-from cellctl.demo import SimCell, sim_cell
+from cellctl.demo import SimCell, sim_cell, with_tool_markers
 from cellctl.faults import FaultCode
 from cellctl.record import schemas
 from cellctl.record.reader import RecordingReader
@@ -23,17 +23,12 @@ from cellctl.transform import Transform
 pytestmark = pytest.mark.slow
 
 RECIPE = 103
-#: a scalene layout of about 250 mm on the flange, as bench/closed_loop.py's
-TOOL = {"T1": (-120.0, -40.0, 50.0), "T2": (130.0, -25.0, 50.0), "T3": (15.0, 110.0, 50.0),
-        "T4": (-40.0, 45.0, 110.0)}  # fmt: skip
-
-
 def cell_config(tool: bool) -> CellConfig:
-    """The reference cell, fast, with (or without) the tool markers."""
+    """The reference cell, fast, with (or without) the demo's tool markers."""
     cfg = load_config(example_config_path(), log_warnings=False)
-    markers = CellConfig.model_validate({"tool": {"markers": TOOL}}).tool.markers if tool else None
+    if tool:
+        cfg = with_tool_markers(cfg)
     return cfg.model_copy(update={
-        "tool": cfg.tool.model_copy(update={"markers": markers}),
         "solver": cfg.solver.model_copy(update={"calibration_frames": 40}),
         "verify": cfg.verify.model_copy(update={"settle_s": 0.1, "frames": 30, "speed": 50.0}),
         "robot": cfg.robot.model_copy(update={"speed": 1000.0, "home_speed": 1000.0}),
