@@ -41,7 +41,7 @@ from cellctl.live import LiveServer
 from cellctl.logs import configure_logging
 from cellctl.metrics import Metrics, MetricsServer, Sources, plc_figures
 from cellctl.record import foxglove, schemas
-from cellctl.record.writer import encode
+from cellctl.record.payloads import encode
 from cellctl.sim.plc import PlcSim
 
 SUBPROTOCOL = Subprotocol("foxglove.sdk.v1")

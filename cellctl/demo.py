@@ -19,7 +19,7 @@ from typing import Literal
 
 import numpy as np
 
-from cellctl.config import CellConfig, Recipe
+from cellctl.config import CellConfig, Recipe, load_config
 from cellctl.contract import Command, StatusBit
 from cellctl.faults import FaultCode
 from cellctl.io.plc_modbus import StatusBlock
@@ -83,9 +83,28 @@ def state_text(state: int) -> str:
         return f"unknown state {state}"
 
 
+def tool_markers_toml(layout: dict[str, tuple[float, float, float]] | None = None) -> str:
+    """A `[tool.markers]` table (default `DEMO_TOOL`) to append to a cell's TOML text."""
+    rows = [f"{k} = [{x!r}, {y!r}, {z!r}]" for k, (x, y, z) in (layout or DEMO_TOOL).items()]
+    return "\n".join(["", "[tool.markers]                 # the demo's tool layout (closed loop)",
+                      *rows, ""])
+
+
+def closed_loop_reference(work_dir: Path) -> CellConfig:
+    """The reference cell with the demo's tool markers, loaded from a TOML file written in
+    `work_dir`: the recording's metadata then holds the config really in use, so that
+    `cellctl replay` re-solves with the tool layout the calibration was taken with."""
+    path = work_dir / "cell.toml"
+    text = reference_config_path().read_text(encoding="utf-8")
+    path.write_text(text.rstrip("\n") + "\n" + tool_markers_toml(), encoding="utf-8")
+    return load_config(path, log_warnings=False)
+
+
 def with_tool_markers(base: CellConfig,
                       layout: dict[str, tuple[float, float, float]] | None = None) -> CellConfig:
-    """`base` as a closed-loop cell: with `[tool.markers]` (default `DEMO_TOOL`)."""
+    """`base` as a closed-loop cell: with `[tool.markers]` (default `DEMO_TOOL`), built in
+    code (its `config_text` stays the file's: for benches and tests, not for a recording
+    that is to be replayed; see `closed_loop_reference`)."""
     tool = CellConfig.model_validate({"tool": {"markers": layout or DEMO_TOOL}}).tool
     return base.model_copy(update={"tool": base.tool.model_copy(
         update={"markers": tool.markers})})

@@ -10,11 +10,11 @@ import pytest
 import structlog
 from test_replay import config, recording  # noqa: F401  (the module's recording fixture)
 
+from cellctl.audit.replay import ReplayResult, totals
 from cellctl.cli import main
 from cellctl.commands import sim as sim_command
 from cellctl.logs import configure_logging
 from cellctl.record.reader import ReadReport
-from cellctl.record.replay import ReplayResult, totals
 
 
 def test_a_report_reads_as_english() -> None:

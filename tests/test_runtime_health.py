@@ -20,14 +20,14 @@ from typing import Any
 import pytest
 import structlog
 
+from cellctl.audit.replay import expand_paths, replay
+from cellctl.audit.verify import Verdict
 from cellctl.config import CellConfig, example_config_path, load_config
 from cellctl.contract import Command, StatusBit
 from cellctl.demo import SimCell, sim_cell
 from cellctl.logs import configure_logging
 from cellctl.record import RecorderState, schemas
 from cellctl.record.reader import RecordingReader
-from cellctl.record.replay import expand_paths, replay
-from cellctl.record.verify import Verdict
 from cellctl.runtime import activities
 from cellctl.sim.plc import describe
 from cellctl.states import State

@@ -32,11 +32,11 @@ from cellctl.demo import (
     CycleReport,
     FaultKind,
     SimCell,
+    closed_loop_reference,
     reference_config_path,
     sim_cell,
     summary_table,
     tolerance_text,
-    with_tool_markers,
 )
 from cellctl.logs import configure_logging
 from cellctl.runtime import stamp
@@ -123,9 +123,8 @@ async def demo(cycles: int, logs: Path, fault: FaultKind | None, seed: int,
     with log_file.open("w", encoding="utf-8") as stream, \
             tempfile.TemporaryDirectory(prefix="cellctl-demo-") as state:
         configure_logging("info", json=True, stream=stream)
-        base = load_config(reference_config_path(), log_warnings=False)
-        if not open_loop:
-            base = with_tool_markers(base)
+        base = (load_config(reference_config_path(), log_warnings=False) if open_loop
+                else closed_loop_reference(Path(state)))
         try:
             async with sim_cell(base, state_dir=Path(state), log_dir=logs, seed=seed,
                                 robot_error=RobotErrorModel(seed=seed)) as cell:

@@ -16,8 +16,8 @@ import time
 from datetime import datetime
 from pathlib import Path
 
+from cellctl.audit.replay import Filters, expand_paths, replay, table, to_csv, to_json, totals
 from cellctl.commands import recording_problem
-from cellctl.record.replay import Filters, expand_paths, replay, table, to_csv, to_json, totals
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

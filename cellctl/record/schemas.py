@@ -32,7 +32,7 @@ TF = "/tf"
 DRIFT = "/closed_loop/drift"
 VERIFICATION = "/closed_loop/verification"
 CORRECTION = "/closed_loop/correction"
-CLOSED_LOOP_TOPICS = {"drift": DRIFT, "verification": VERIFICATION, "correction": CORRECTION}
+
 MARKERS = "/markers"
 
 MESSAGE_ENCODING = "json"
@@ -250,6 +250,10 @@ TOPICS: tuple[Topic, ...] = (
             "result": {"enum": ["ok", "fault", "aborted"]},
             "fault": {"type": ["object", "null"]},
             "motion": {"oneOf": [_OAT, {"type": "null"}]},
+            "duration_s": {"type": ["number", "null"]},
+            "unrecorded_cycles": {"type": "integer", "minimum": 1,
+                                  "description": "cycles before this one the recorder could"
+                                                 " not write (recording.required = false)"},
             "closed_loop": {"type": "object", "description": "a cell with tool markers: "
                             "achieved_mm, achieved_deg, corrections, drift_mm, drift_level"},
         },

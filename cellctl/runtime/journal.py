@@ -29,6 +29,7 @@ from cellctl.io.mocap import MarkerFrame
 from cellctl.io.plc_modbus import CommandEdge, PlcEvent, PlcLost, SafetyChanged, StatusBlock
 from cellctl.logs import add_processor
 from cellctl.record import Recorder, RecorderHealth
+from cellctl.record.payloads import Window
 from cellctl.transform import Oat
 
 log = structlog.get_logger()
@@ -41,8 +42,6 @@ SEQUENCE_FILE = "sequence.json"
 
 RunKind = Literal["cycle", "calibration"]
 Result = Literal["ok", "fault", "aborted"]
-#: verify: a closed-loop cell's verification window; drift: a second look at home
-Window = Literal["calibration", "measure", "verify", "drift"]
 
 
 def stamp(t: float | None = None) -> str:
