@@ -27,10 +27,18 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from cellctl.config import CellConfig, Recipe, ToolConfig, VerifyConfig
-from cellctl.faults import MarkersInvalid, PositionNotReached
+from cellctl.faults import CalibrationInvalid, MarkersInvalid, PositionNotReached
 from cellctl.labelling import Body, Region, fit_checked, label_body, second_instance
 from cellctl.registration import FloatArray
-from cellctl.solver import Measurement, ToolAtHome, measure_body, tool_target
+from cellctl.solver import (
+    Calibration,
+    CycleSolution,
+    Measurement,
+    ToolAtHome,
+    measure_body,
+    solve_cycle,
+    tool_target,
+)
 from cellctl.transform import Transform, rotation_angles_deg, rotation_vectors
 
 #: false-alarm probability of one drift look at the alarm level (issue 12: < 1e-5)
@@ -340,6 +348,23 @@ def drift_dict(check: DriftCheck) -> dict[str, object]:
             "drift": check.drift.to_list()}
 
 
+def tool_at_home(calibration: Calibration) -> ToolAtHome:
+    """The calibration's tool at home; CalibrationInvalid for a file without one."""
+    if calibration.tool is None:  # check_matches refuses such a file; be sure anyway
+        raise CalibrationInvalid("the calibration has no tool markers at home: calibrate again")
+    return calibration.tool
+
+
+def solve_measuring(frames: Sequence[ArrayLike], recipe: Recipe, calibration: Calibration,
+                    cfg: CellConfig) -> tuple[Measurement, CycleSolution]:  # fmt: skip
+    """A closed-loop cell's Measuring window: the tool at home first (its measurement, for
+    the drift check), then `solve_cycle` on what is left (the second-casting rule applies
+    to what remains after both). Raises as `measure_tool` and `solve_cycle`."""
+    calibration.check_matches(cfg)
+    tool, rest = measure_tool(frames, cfg, tool_at_home(calibration).home)
+    return tool, solve_cycle(rest, recipe, calibration, cfg)
+
+
 @dataclass(frozen=True, eq=False)
 class CastingSeen:
     """The casting as the Measuring window saw it: the pose and the mean markers."""
@@ -348,6 +373,11 @@ class CastingSeen:
     #: (M, 3) mean markers in model order, mm in {C}
     points: FloatArray
     frames: int
+
+    @classmethod
+    def of(cls, solution: CycleSolution) -> CastingSeen:
+        points = np.array([solution.mean_markers[k] for k in solution.labels], dtype=float)
+        return cls(solution.T_C_V, points, solution.frames_used)
 
 
 @dataclass(frozen=True, eq=False)

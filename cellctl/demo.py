@@ -90,13 +90,15 @@ def tool_markers_toml(layout: dict[str, tuple[float, float, float]] | None = Non
                       *rows, ""])
 
 
-def closed_loop_reference(work_dir: Path) -> CellConfig:
+def closed_loop_reference(work_dir: Path, extra_toml: str = "") -> CellConfig:
     """The reference cell with the demo's tool markers, loaded from a TOML file written in
     `work_dir`: the recording's metadata then holds the config really in use, so that
-    `cellctl replay` re-solves with the tool layout the calibration was taken with."""
+    `cellctl replay` re-solves with the tool layout the calibration was taken with.
+    `extra_toml`: tables the reference file does not have (a `[verify]`), appended."""
     path = work_dir / "cell.toml"
     text = reference_config_path().read_text(encoding="utf-8")
-    path.write_text(text.rstrip("\n") + "\n" + tool_markers_toml(), encoding="utf-8")
+    path.write_text(text.rstrip("\n") + "\n" + tool_markers_toml() + extra_toml,
+                    encoding="utf-8")
     return load_config(path, log_warnings=False)
 
 

@@ -10,9 +10,11 @@ from pathlib import Path
 
 import pytest
 
+from cellctl.audit.replay import AuditRow, expand_paths, replay
+from cellctl.audit.verify import Verdict
 from cellctl.config import CellConfig, example_config_path, load_config
 from cellctl.contract import CLOSED_LOOP_BLOCK_SIZE, STATUS_BLOCK_SIZE, Command, StatusBit
-from cellctl.demo import SimCell, sim_cell, with_tool_markers
+from cellctl.demo import SimCell, closed_loop_reference, sim_cell
 from cellctl.faults import FaultCode
 from cellctl.record import schemas
 from cellctl.record.reader import RecordingReader
@@ -23,14 +25,17 @@ from cellctl.transform import Transform
 pytestmark = pytest.mark.slow
 
 RECIPE = 103
-def cell_config(tool: bool) -> CellConfig:
-    """The reference cell, fast, with (or without) the demo's tool markers."""
-    cfg = load_config(example_config_path(), log_warnings=False)
-    if tool:
-        cfg = with_tool_markers(cfg)
-    return cfg.model_copy(update={
+#: a shorter verification than the default, written into the config (the replay reads it)
+VERIFY = "\n[verify]\nsettle_s = 0.1\nframes = 30\nspeed = 50.0\n"
+
+
+def cell_config(work: Path, tool: bool) -> CellConfig:
+    """The reference cell, fast, with (or without) the demo's tool markers in its TOML."""
+    work.mkdir(exist_ok=True)
+    cfg = (closed_loop_reference(work, VERIFY) if tool
+           else load_config(example_config_path(), log_warnings=False))
+    return cfg.model_copy(update={  # the replay needs none of these
         "solver": cfg.solver.model_copy(update={"calibration_frames": 40}),
-        "verify": cfg.verify.model_copy(update={"settle_s": 0.1, "frames": 30, "speed": 50.0}),
         "robot": cfg.robot.model_copy(update={"speed": 1000.0, "home_speed": 1000.0}),
     })
 
@@ -43,7 +48,8 @@ def run_cell(tmp_path: Path, cfg: CellConfig,
 
 @pytest.fixture
 async def honest(tmp_path: Path) -> AsyncIterator[SimCell]:
-    async with run_cell(tmp_path, cell_config(True), RobotErrorModel(seed=4)) as c:
+    cfg = cell_config(tmp_path / "cfg", True)
+    async with run_cell(tmp_path, cfg, RobotErrorModel(seed=4)) as c:
         yield c
 
 
@@ -98,11 +104,23 @@ async def test_corrections_converge_with_the_honest_robot(honest: SimCell) -> No
     tf = {t["child_frame_id"] for m in recorded(honest, schemas.TF)
           for t in m["transforms"]}  # type: ignore[attr-defined]
     assert {"tool_measured", "tool_target_measured"} <= tf
+    # the replay derives the drift look, each verification and correction again
+    row = replayed(honest)[-1]
+    assert row.verdict == Verdict.VERIFIED, row.detail
+    assert f"{len(checks)} verification(s) and {corrections} correction(s) re-derived" in row.detail
+
+
+def replayed(cell: SimCell) -> list[AuditRow]:
+    path = cell.runtime.recording
+    assert path is not None
+    result = replay(expand_paths([path.parent]))
+    assert result.ok, [(r.verdict, r.detail) for r in result.rows]
+    return [r for r in result.rows if not r.cycle_id.endswith("calibration")]
 
 
 async def test_a_robot_that_lands_anywhere_is_position_not_reached(tmp_path: Path) -> None:
     wild = RobotErrorModel(seed=2, max_mm=0.1, max_deg=0.05, repeatability_mm=1.5)
-    async with run_cell(tmp_path, cell_config(True), wild) as cell:
+    async with run_cell(tmp_path, cell_config(tmp_path / "cfg", True), wild) as cell:
         op, plc = cell.operator, cell.sims.plc
         await op.calibrate()
         await op.ready()
@@ -138,17 +156,23 @@ async def test_a_bumped_camera_is_calibration_drift_before_any_motion(honest: Si
     assert moves(honest) == [], "no motion before the drift check"
     assert not block.status & (StatusBit.CALIBRATED | StatusBit.READY)
     assert block.loop is not None and block.loop.drift_mm > 2.0
+    await asyncio.to_thread(honest.runtime.recorder.drain)
+    looks = [m["check"]["look"] for m in recorded(honest, schemas.DRIFT)]  # type: ignore[index]
+    assert looks == [1, 2], "confirmed by a second look"
     # RESET clears the fault, not the drift: home, Idle, READY 0 until CALIBRATE
     await plc.command(Command.RESET)
     block = await op.in_state(State.Idle)
     assert block.fault_code == 0 and not block.status & (StatusBit.CALIBRATED | StatusBit.READY)
     await op.calibrate()
     assert op.status.status & StatusBit.READY
+    await asyncio.to_thread(honest.runtime.recorder.drain)
+    row = replayed(honest)[0]
+    assert row.verdict == Verdict.FAULT_REPRODUCED and "drift re-derived: 2" in row.detail
 
 
 async def test_a_cell_without_tool_markers_writes_12_registers_and_is_unchanged(
         tmp_path: Path) -> None:  # fmt: skip
-    async with run_cell(tmp_path, cell_config(False), None) as cell:
+    async with run_cell(tmp_path, cell_config(tmp_path / "cfg", False), None) as cell:
         await cell.operator.calibrate()
         report = await cell.operator.cycle(1, 1, RECIPE)
         assert report.ok, report.note

@@ -21,6 +21,7 @@ from cellctl.record import payloads, schemas
 from cellctl.record.metadata import RunMetadata
 from cellctl.record.payloads import (
     CalibrationEvent,
+    ClosedLoopCheck,
     CycleSummary,
     Fault,
     FaultInfo,
@@ -79,6 +80,12 @@ class CycleRecord:
     rx: list[str] = field(default_factory=list)
     faults: list[Fault] = field(default_factory=list)
     summary: CycleSummary | None = None
+    #: a closed-loop cell: the verification windows' frames (one after the other, each
+    #: `verify.frames` long) and the second looks at home, with the verdicts recorded
+    verify_frames: list[Frame] = field(default_factory=list)
+    drift_frames: list[Frame] = field(default_factory=list)
+    verifications: list[ClosedLoopCheck] = field(default_factory=list)
+    drifts: list[ClosedLoopCheck] = field(default_factory=list)
 
     @property
     def is_calibration(self) -> bool:
@@ -243,18 +250,26 @@ _SHARED = 32
 #: the audit's topics, decoded; the others are skipped
 _CODECS: dict[str, payloads.Codec[Any]] = {c.topic: c for c in (
     payloads.MOCAP, payloads.SOLUTION, payloads.CALIBRATION, payloads.ROBOT_LINES,
-    payloads.ROBOT_MOTION, payloads.FAULT, payloads.CYCLE, payloads.TRANSITION)}
+    payloads.ROBOT_MOTION, payloads.FAULT, payloads.CYCLE, payloads.TRANSITION,
+    payloads.VERIFICATION, payloads.DRIFT)}
 #: the topics the assembler reads: a reader can skip the others unread
 TOPICS = frozenset(_CODECS)
 #: link keep-alive lines: not part of what a cycle did
 _KEEPALIVE = ("PING", "PONG")
 
 
+_WINDOWS = {"measure": lambda c: c.measure, "calibration": lambda c: c.calibration_frames,
+            "verify": lambda c: c.verify_frames, "drift": lambda c: c.drift_frames}
+
+
 def _add(cycle: CycleRecord, topic: str, d: Any) -> None:
     """Put a decoded message (of `topic`'s type) where its cycle keeps it."""
     if topic == schemas.MOCAP:
-        frames = cycle.measure if d["window"] == "measure" else cycle.calibration_frames
-        frames.append(d["markers"])
+        _WINDOWS[d["window"]](cycle).append(d["markers"])
+    elif topic == schemas.VERIFICATION:
+        cycle.verifications.append(d)
+    elif topic == schemas.DRIFT:
+        cycle.drifts.append(d)
     elif topic == schemas.SOLUTION:
         cycle.solution = d
     elif topic == schemas.ROBOT_MOTION:

@@ -27,7 +27,9 @@ from typing import Any
 
 import numpy as np
 
+from cellctl.audit.closed_loop import corrective_moves, drift_problems, verification_problems
 from cellctl.audit.cycles import CycleRecord, Frame
+from cellctl.closed_loop import CastingSeen, measure_tool, tool_at_home
 from cellctl.config import CellConfig, ConfigError, Recipe
 from cellctl.faults import CellFault, FaultCode, NotCalibrated, OutOfLimits, UnknownRecipe
 from cellctl.solver import Calibration, calibrate, check_limits, resolve_batch, solve_cycle
@@ -109,7 +111,7 @@ class Verifier:
             if not isinstance(job, _Job):
                 checks[i] = job
                 continue
-            fast = None if self.full else _fast_inputs(i, job)
+            fast = None if self.full or job.config.closed_loop else _fast_inputs(i, job)
             if fast is None:
                 checks[i] = _full(job)
             else:
@@ -177,7 +179,9 @@ def _precheck(cycle: CycleRecord) -> Check | None:
                 return Verdict.ABORTED, f"calibration aborted by {name}"
         return None
     move = cycle.move()
-    if move is None and cycle.solution is None and (code is None or code not in SOLVER_FAULTS):
+    drift = code == FaultCode.CALIBRATION_DRIFT and bool(cycle.drifts)  # re-derived
+    if move is None and cycle.solution is None and not drift and (
+            code is None or code not in SOLVER_FAULTS):
         reason = f"ended by {cycle.fault.get('name', code)}" if cycle.fault else cycle.result
         return Verdict.NOT_SOLVED, f"no solve to check ({reason})"
     if move is not None and not cycle.measure:
@@ -188,7 +192,39 @@ def _precheck(cycle: CycleRecord) -> Check | None:
 def _full(job: _Job) -> Check:
     if job.cycle.is_calibration:
         return _judge_calibration(job)
+    if job.config.closed_loop and isinstance(job.calibration, Calibration) and job.recipe:
+        return _closed_loop(job, job.calibration, job.recipe)
     return judge(job.cycle, _solve(job), "re-solved")
+
+
+def _closed_loop(job: _Job, calibration: Calibration, recipe: Recipe) -> Check:
+    """A closed-loop cycle: the tool first (the drift looks derived again), then the casting
+    among what is left (the solve), then each verification and correction."""
+    cycle, cfg = job.cycle, job.config
+    try:
+        calibration.check_matches(cfg)
+        tool, rest = measure_tool(job.frames, cfg, tool_at_home(calibration).home)
+    except CellFault as fault:
+        return judge(cycle, fault, "re-solved")
+    problems = drift_problems(cycle, cfg, calibration, tool, TOLERANCE_MM)
+    if problems:
+        return Verdict.MISMATCH, "; ".join(problems)
+    looks = f"{len(cycle.drifts)} drift look(s)"
+    if cycle.fault_code == FaultCode.CALIBRATION_DRIFT:
+        return Verdict.FAULT_REPRODUCED, f"drift re-derived: {looks}"
+    try:
+        solution = solve_cycle(rest, recipe, calibration, cfg)
+    except CellFault as fault:
+        return judge(cycle, fault, "re-solved")
+    verdict, detail = judge(cycle, solution.motion, "re-solved")
+    if verdict is not Verdict.VERIFIED:
+        return verdict, detail
+    problems = verification_problems(cycle, cfg, recipe, calibration, CastingSeen.of(solution),
+                                     TOLERANCE_MM, TOLERANCE_DEG)
+    if problems:
+        return Verdict.MISMATCH, "; ".join(problems)
+    return verdict, (f"{detail}; {looks}, {len(cycle.verifications)} verification(s) and "
+                     f"{len(corrective_moves(cycle))} correction(s) re-derived")
 
 
 def _solve(job: _Job) -> Outcome:

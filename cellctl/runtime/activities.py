@@ -21,7 +21,6 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Literal, Protocol
 
-import numpy as np
 import structlog
 
 from cellctl import states
@@ -34,13 +33,13 @@ from cellctl.closed_loop import (
     drift_dict,
     home_drift,
     measure_tool,
+    tool_at_home,
     verify_window,
 )
 from cellctl.config import CellConfig
 from cellctl.contract import Safety
 from cellctl.faults import (
     CalibrationDrift,
-    CalibrationInvalid,
     CellFault,
     FaultCode,
     PositionNotReached,
@@ -50,7 +49,6 @@ from cellctl.io.robot import Motion
 from cellctl.runtime.journal import CycleJournal, Window
 from cellctl.solver import (
     Calibration,
-    CycleSolution,
     SolutionOutOfLimits,
     ToolAtHome,
     calibrate,
@@ -206,7 +204,7 @@ class Activities:
                               taken=True)
         log.info("solved", oat=[round(v, 3) for v in solution.oat],
                  rms_mm=round(solution.rms_mm, 4), frames_used=solution.frames_used)
-        self._casting = _casting_seen(solution)
+        self._casting = CastingSeen.of(solution)
         return states.Measured(solution.oat)
 
     # --- the closed loop (a cell with tool markers) ---------------------------------------
@@ -222,7 +220,7 @@ class Activities:
         Above the alarm level a second window looks again; only a drift both windows
         show is CALIBRATION_DRIFT, and the calibration is then no longer in use (a new
         CALIBRATE is needed; a RESET clears the fault, not the drift)."""
-        home = _tool_home(calibration)
+        home = tool_at_home(calibration)
         check, rest = await self._drift_look(points, home, 1)
         if check.level is DriftLevel.ALARM:
             again = await self._window("drift", *self._verify_window())
@@ -296,17 +294,6 @@ class Activities:
         finally:
             self.journal.close_window(frames)
         return [f.markers for f in frames]
-
-
-def _casting_seen(solution: CycleSolution) -> CastingSeen:
-    points = np.array([solution.mean_markers[k] for k in solution.labels], dtype=float)
-    return CastingSeen(solution.T_C_V, points, solution.frames_used)
-
-
-def _tool_home(calibration: Calibration) -> ToolAtHome:
-    if calibration.tool is None:  # check_matches refuses such a file; be sure anyway
-        raise CalibrationInvalid("the calibration has no tool markers at home: calibrate again")
-    return calibration.tool
 
 
 async def save_or_roll_back(result: Calibration, path: Path) -> None:
