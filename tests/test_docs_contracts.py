@@ -18,9 +18,9 @@ def _fault_rows() -> dict[int, tuple[str, str]]:
     return {int(code): (name, text) for code, name, text in rows}
 
 
-#: codes the pure closed-loop math already defines (cellctl.closed_loop raises them) but
-#: that the running cell does not raise until its issue wires the Verifying state
-DEFINED_NOT_YET_RAISED = {FaultCode.POSITION_NOT_REACHED: 12, FaultCode.CALIBRATION_DRIFT: 12}
+#: codes defined but not yet raised by the running cell (none since issue 12 wired the
+#: closed loop's faults 14 and 15), with their issue
+DEFINED_NOT_YET_RAISED: dict[FaultCode, int] = {}
 
 
 def test_every_fault_code_is_in_the_table_and_every_other_is_planned() -> None:
@@ -54,6 +54,14 @@ def test_states_and_status_bits_not_in_the_code_are_planned() -> None:
     for _, name in re.findall(r"bit (\d) `([A-Z_]+)`", planned):
         assert name not in StatusBit.__members__, name
     assert not planned or re.match(r"(,|:)? ?issue \d+", planned), planned
+
+
+def test_the_closed_loop_registers_are_implemented() -> None:
+    """Registers 112-115 (issue 12) are written by a cell with tool markers."""
+    for register in (112, 113, 114, 115):
+        (row,) = re.findall(rf"^\| {register} \| `\w+` \| (.*) \|$", DOC, re.M)
+        assert "planned" not in row, register
+    assert "planned, issue 12" not in DOC
 
 
 def test_the_contract_page_is_the_one_cited() -> None:

@@ -18,9 +18,9 @@ from cellctl.record import schemas
 STATE = f"{schemas.TRANSITION}.dest"
 FAULT_NAME = f"{schemas.FAULT}.name"
 RESIDUAL_MM = f"{schemas.SOLUTION}.solution.rms_mm"
-#: fields the closed loop (issue 12) adds to the cycle summary and the calibration event
-ACHIEVED_ERROR_MM = f"{schemas.CYCLE}.achieved_error_mm"
-DRIFT_MM = f"{schemas.CALIBRATION}.drift_mm"
+#: the closed loop (issue 12): the achieved error in the cycle summary, each drift look
+ACHIEVED_ERROR_MM = f"{schemas.CYCLE}.closed_loop.achieved_mm"
+DRIFT_MM = f"{schemas.DRIFT}.check.translation_mm"
 PATHS = (STATE, FAULT_NAME, RESIDUAL_MM, ACHIEVED_ERROR_MM, DRIFT_MM)
 
 
