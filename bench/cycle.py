@@ -13,9 +13,15 @@ time.monotonic() (CLOCK_MONOTONIC, shared on Linux). Per cycle it measures:
   simulator, and the same from the PLC's register change (adds up to one poll);
 - CPU while idle (Calibrated, nothing to do) and during normal cycles.
 
+With `--closed-loop` the cell has the demo's tool markers and an honest robot
+(`RobotErrorModel(seed)`), and per normal cycle it also measures START edge ->
+IN_POSITION seen by the PLC, each verification (the robot's DONE -> the next corrective
+MOVE on the wire, or IN_POSITION seen) and each correction (corrective MOVE -> its DONE).
+
 Targets: START->MOVE p99 < 3 poll periods + the measuring window; STOP p99 < one poll
-period; idle CPU < 2 % of a core. Prints each figure and whether its target is met;
-exit 0 when all are met, 1 otherwise.
+period; idle CPU < 2 % of a core; closed loop: verification p99 <= verify.settle_s +
+the window (verify.frames at the mocap rate) + 0.1 s. Prints each figure and whether its
+target is met; exit 0 when all are met, 1 otherwise.
 """
 
 from __future__ import annotations
@@ -32,12 +38,13 @@ from typing import Any
 
 import numpy as np
 
-from cellctl.config import example_config_path, load_config
+from cellctl.config import CellConfig, example_config_path, load_config
 from cellctl.contract import Command, StatusBit
-from cellctl.demo import Operator, Sims, point_at
+from cellctl.demo import Operator, Sims, closed_loop_reference, point_at
 from cellctl.io.plc_modbus import PlcEvent, SafetyChanged
 from cellctl.logs import configure_logging
 from cellctl.runtime import CellRuntime
+from cellctl.sim.robot import RobotErrorModel
 from cellctl.states import State
 from cellctl.systemd import Notifier, WatchdogFeeder
 
@@ -55,20 +62,42 @@ WATCHDOG_SEC = 2.0
 # --- the cell side (child process) ---------------------------------------------------------
 
 
-def cell_side(conn: Connection, cycles: int, seed: int) -> None:
+def reference(closed_loop: bool, work: Path) -> CellConfig:
+    """The reference cell, or with `closed_loop` the demo's closed-loop one."""
+    if closed_loop:
+        return closed_loop_reference(work)
+    return load_config(example_config_path(), log_warnings=False)
+
+
+def cell_side(conn: Connection, cycles: int, seed: int, closed_loop: bool) -> None:
     configure_logging("warning", json=True, stream=open("/dev/null", "w"))  # noqa: SIM115
-    asyncio.run(_cell_side(conn, cycles, seed))
+    asyncio.run(_cell_side(conn, cycles, seed, closed_loop))
 
 
-async def _cell_side(conn: Connection, cycles: int, seed: int) -> None:
+def closed_loop_times(robot_received: list[tuple[float, str]], robot_sent: list[tuple[float, str]],
+                      since: float, t_in: float) -> tuple[list[float], list[float]]:
+    """(verifications, corrections) of one cycle in s: DONE -> next MOVE or IN_POSITION,
+    and corrective MOVE -> its DONE."""
+    moves = [(t, ln.split()[1]) for t, ln in robot_received if t > since and ln.startswith("MOVE ")]
+    done = {ln.split()[1]: t for t, ln in robot_sent if t > since and ln.startswith("DONE ")}
+    ends = [t for t, _ in moves[1:]] + [t_in]
+    verifications = [end - done[seq] for (_, seq), end in zip(moves, ends, strict=True)]
+    corrections = [done[seq] - t for t, seq in moves[1:]]
+    return verifications, corrections
+
+
+async def _cell_side(conn: Connection, cycles: int, seed: int, closed_loop: bool) -> None:
     loop = asyncio.get_running_loop()
-    base = load_config(example_config_path(), log_warnings=False)
-    sims = await Sims.start(base, seed=seed, speed_scale=SPEED_SCALE, rate_hz=MOCAP_HZ)
+    work = Path(tempfile.mkdtemp(prefix="cellctl-bench-cell-"))
+    base = reference(closed_loop, work)
+    sims = await Sims.start(base, seed=seed, speed_scale=SPEED_SCALE, rate_hz=MOCAP_HZ,
+                            robot_error=RobotErrorModel(seed=seed) if closed_loop else None)
     conn.send((sims.plc.port, sims.robot.port, sims.mocap.port))
     await loop.run_in_executor(None, conn.recv)  # the controller is up
     op = Operator(sims, base, np.random.default_rng(seed), say=lambda _: None)
     plc, robot = sims.plc, sims.robot
-    out: dict[str, Any] = {"start_move": [], "drops": []}
+    out: dict[str, Any] = {"start_move": [], "drops": [], "in_position": [], "verify": [],
+                           "correct": [], "corrections": []}
     await op.calibrate()
     await asyncio.sleep(SETTLE_SECONDS)
     conn.send(("mark", "idle"))
@@ -97,6 +126,14 @@ async def _cell_side(conn: Connection, cycles: int, seed: int) -> None:
         t_edge, t_move = await start()
         out["start_move"].append(t_move - t_edge)
         await op.in_state(State.AwaitingWeld)
+        t_in = time.monotonic()
+        if closed_loop:
+            out["in_position"].append(t_in - t_edge)
+            verifications, corrections = closed_loop_times(robot.received, robot.sent, t_edge,
+                                                           t_in)
+            out["verify"] += verifications
+            out["correct"] += corrections
+            out["corrections"].append(len(corrections))
         await plc.command(Command.WELD_DONE)  # returns in Reset: Calibrated is back home
         await op.in_state(State.Calibrated)
         conn.send(("mark", "cycle"))
@@ -157,14 +194,14 @@ async def bare_timer_cpu(period: float, seconds: float = 3.0) -> float:
     return (time.process_time() - cpu) / (loop.time() - t0)
 
 
-async def controller(cycles: int, seed: int) -> int:
+async def controller(cycles: int, seed: int, closed_loop: bool) -> int:
     ctx = mp.get_context("spawn")
     here, there = ctx.Pipe()
-    child = ctx.Process(target=cell_side, args=(there, cycles, seed), daemon=True)
+    child = ctx.Process(target=cell_side, args=(there, cycles, seed, closed_loop), daemon=True)
     child.start()
     loop = asyncio.get_running_loop()
     ports = await loop.run_in_executor(None, here.recv)
-    base = load_config(example_config_path(), log_warnings=False)
+    base = reference(closed_loop, Path(tempfile.mkdtemp(prefix="cellctl-bench-")))
     cfg = point_at(base, *ports)
     floor = await bare_timer_cpu(cfg.plc.poll_period)
     seen: list[float] = []
@@ -190,12 +227,14 @@ async def controller(cycles: int, seed: int) -> int:
         result = await loop.run_in_executor(None, listen, here, marks)
         await rt.close()
     child.join(10)
+    verify_target = (cfg.verify.settle_s + cfg.verify.frames / MOCAP_HZ + 0.1
+                     if closed_loop else None)
     return report(cfg.plc.poll_period, cfg.solver.measure_frames / MOCAP_HZ, cycles, result,
-                  seen, marks, floor)
+                  seen, marks, floor, verify_target)
 
 
 def report(poll: float, window: float, cycles: int, result: dict[str, Any], seen: list[float],
-           marks: dict[str, list[Mark]], floor: float) -> int:
+           marks: dict[str, list[Mark]], floor: float, verify_target: float | None = None) -> int:
     start_move = [v * 1e3 for v in result["start_move"]]
     drops = result["drops"]
     # the driver sees each drop once (recovering raises the bits again: no drop event)
@@ -228,10 +267,30 @@ def report(poll: float, window: float, cycles: int, result: dict[str, Any], seen
           f"{busy_wall:.0f} s")
     print(f"for scale, a bare asyncio timer every {poll * 1e3:.0f} ms: {100 * floor:5.2f} % of a "
           "core on this machine")
+    if verify_target is not None:
+        met["verify"] = closed_loop_report(result, verify_target)
     ok = all(met.values())
     missed = ", ".join(k for k, v in met.items() if not v)
     print("targets met" if ok else f"TARGET MISSED: {missed}")
     return 0 if ok else 1
+
+
+def closed_loop_report(result: dict[str, Any], target: float) -> bool:
+    """Print the closed loop's figures; whether verification p99 meets `target` (s)."""
+    ms = {k: [v * 1e3 for v in result[k]] for k in ("in_position", "verify", "correct")}
+    counts = np.bincount(result["corrections"])
+    print(f"START edge -> IN_POSITION:        median {np.median(ms['in_position']):7.1f} ms, p99 "
+          f"{percentile(ms['in_position'], 99):7.1f} ms  (corrections per cycle: "
+          + ", ".join(f"{n}: {c}" for n, c in enumerate(counts) if c) + ")")
+    ok = percentile(ms["verify"], 99) <= target * 1e3
+    print(f"each verification (DONE -> MOVE / IN_POSITION): median {np.median(ms['verify']):6.1f}"
+          f" ms, p99 {percentile(ms['verify'], 99):6.1f} ms  (target p99 <= settle + window + "
+          f"100 ms = {target * 1e3:.0f} ms: {'met' if ok else 'MISSED'})")
+    if ms["correct"]:
+        print(f"each correction (MOVE -> DONE):   median {np.median(ms['correct']):7.1f} ms, p99 "
+              f"{percentile(ms['correct'], 99):7.1f} ms  (the robot's motion, "
+              f"{SPEED_SCALE:g}x the configured speed)")
+    return ok
 
 
 def main() -> int:
@@ -239,8 +298,10 @@ def main() -> int:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--cycles", type=int, default=200)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--closed-loop", action="store_true",
+                        help="tool markers and an honest robot: state 6 and corrections")
     args = parser.parse_args()
-    return asyncio.run(controller(args.cycles, args.seed))
+    return asyncio.run(controller(args.cycles, args.seed, args.closed_loop))
 
 
 if __name__ == "__main__":
