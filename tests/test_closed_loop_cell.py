@@ -96,6 +96,8 @@ async def test_corrections_converge_with_the_honest_robot(honest: SimCell) -> No
     assert len(recorded(honest, schemas.CORRECTION)) == corrections
     drifts = [m["check"] for m in recorded(honest, schemas.DRIFT)]
     assert drifts and drifts[0]["level"] in ("ok", "warning")
+    outs = [m["values"] for m in recorded(honest, schemas.PLC_OUT)]
+    assert outs[-1]["loop"]["corrections"] == corrections  # type: ignore[index]
     windows = {m["window"] for m in recorded(honest, schemas.MOCAP)}
     assert {"measure", "verify"} <= windows
     cycle = recorded(honest, schemas.CYCLE)[-1]
@@ -182,3 +184,4 @@ async def test_a_cell_without_tool_markers_writes_12_registers_and_is_unchanged(
         states = [m["dest"] for m in recorded(cell, schemas.TRANSITION)]
         assert "Verifying" not in states
         assert not recorded(cell, schemas.VERIFICATION) and not recorded(cell, schemas.DRIFT)
+        assert not any("loop" in m["values"] for m in recorded(cell, schemas.PLC_OUT))  # type: ignore[operator]

@@ -11,6 +11,7 @@ the run's last transition and its fault are part of it, and the flush (fsync) co
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import time
@@ -330,7 +331,8 @@ class CycleJournal:
         self.recorder.plc("out", {
             "state": block.state, "status": block.status, "fault_code": block.fault_code,
             "cycle_count": block.cycle_count,
-            "last_motion": None if block.last_motion is None else list(block.last_motion)})
+            "last_motion": None if block.last_motion is None else list(block.last_motion),
+            **({} if block.loop is None else {"loop": dataclasses.asdict(block.loop)})})
 
     def robot_line(self, direction: Literal["tx", "rx"], line: str) -> None:
         self.recorder.robot_line(self.run_id, direction, line)
