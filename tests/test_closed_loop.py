@@ -15,17 +15,22 @@ import pytest
 from cellctl.calibration_store import load_calibration, save_calibration
 from cellctl.closed_loop import (
     DRIFT_FALSE_ALARM,
+    CastingSeen,
     DriftLevel,
     DriftModel,
     chi2_quantile_even,
     chi2_survival_even,
     corrective_motion,
     drift_check,
+    home_drift,
+    measure_tool,
     plate_in_tool,
     recipe_plate_error,
+    solve_measuring,
+    verify_window,
 )
 from cellctl.config import CellConfig, ConfigError, parse_config, parse_recipes_csv
-from cellctl.faults import CalibrationInvalid, FaultCode, PositionNotReached
+from cellctl.faults import CalibrationInvalid, FaultCode, MarkersInvalid, PositionNotReached
 from cellctl.registration import register_batch
 from cellctl.sim.robot import RobotErrorModel
 from cellctl.sim.scene import Scene
@@ -343,3 +348,73 @@ def test_rotation_vectors_round_trip_up_to_and_at_180_degrees() -> None:
     back = rotations_from_vectors(rotation_vectors(r))
     assert np.abs(back - r).max() < 1e-7
     assert np.allclose(np.linalg.norm(rotation_vectors(r), axis=1), angles, atol=1e-7)
+
+
+# --- the windows of a closed-loop cell: the tool first, then the casting ----------------
+
+
+def measured_cycle(cfg: CellConfig, seed: int = 8) -> tuple[Scene, Calibration, Any, Any]:
+    """A calibration, a casting placed, and the Measuring window solved tool first."""
+    scene = honest_scene(cfg)
+    cal = calibrate(calibration_frames(cfg, scene), cfg)
+    scene.rod_visible, scene.tool_visible, scene.valve_visible = False, True, True
+    scene.valve = cfg.recipes[7].markers
+    scene.place_casting(np.random.default_rng(seed))
+    rng = np.random.default_rng(seed + 1)
+    tool, solution = solve_measuring([scene.frame_points(rng) for _ in range(10)],
+                                     cfg.recipes[7], cal, cfg)
+    return scene, cal, tool, solution
+
+
+def verification_frames(scene: Scene, solution: Any, n: int = 30) -> list[np.ndarray]:
+    scene.T_R0_R = solution.motion  # a perfect robot: the tool where it was sent
+    rng = np.random.default_rng(3)
+    return [scene.frame_points(rng) for _ in range(n)]
+
+
+def test_the_measuring_window_labels_the_tool_first_then_the_casting_among_the_rest() -> None:
+    cfg = config()
+    scene, cal, tool, solution = measured_cycle(cfg)
+    assert tool.frames_used == 10 and scene.T_C_R0.distance_to(tool.pose)[0] < 0.3
+    ideal = scene.T_C_R0.inverse() @ scene.T_C_V @ tool_target(cfg.recipes[7], cfg.tool)
+    assert solution.motion.distance_to(ideal)[0] < 1.0
+    assert cal.tool is not None
+    assert home_drift(tool, cal.tool, cfg).level is DriftLevel.OK
+
+
+def test_a_verification_measures_the_plate_against_the_casting_and_refines_it() -> None:
+    cfg = config()
+    scene, cal, _, solution = measured_cycle(cfg)
+    casting = CastingSeen.of(solution)
+    predicted = cal.T_C_R0 @ solution.motion
+    seen = verify_window(verification_frames(scene, solution), cfg.recipes[7], casting,
+                         predicted, cfg)
+    assert seen.casting_frames == 30 and seen.casting_shift_mm is not None
+    assert seen.error.within(*cfg.verify.tolerance_for(cfg.recipes[7]))
+    # the refined casting is closer to the truth than the Measuring window's alone
+    assert (scene.T_C_V.distance_to(seen.T_C_V)[0]
+            <= scene.T_C_V.distance_to(casting.T_C_V)[0] + 0.05)
+    # the plate hides the casting: the Measuring window's pose stands
+    scene.valve_visible = False
+    hidden = verify_window(verification_frames(scene, solution), cfg.recipes[7], casting,
+                           predicted, cfg)
+    assert hidden.casting_frames == 0 and hidden.casting_shift_mm is None
+    assert hidden.T_C_V.distance_to(casting.T_C_V)[0] == 0.0
+
+
+def test_a_casting_that_moved_before_the_verification_is_markers_invalid() -> None:
+    cfg = config()
+    scene, cal, _, solution = measured_cycle(cfg)
+    scene.T_C_V = Transform.from_translation(2.0, 0.0, 0.0) @ scene.T_C_V  # knocked
+    with pytest.raises(MarkersInvalid, match="the casting moved"):
+        verify_window(verification_frames(scene, solution), cfg.recipes[7],
+                      CastingSeen.of(solution), cal.T_C_R0 @ solution.motion, cfg)
+
+
+def test_no_tool_where_it_is_predicted_is_markers_invalid() -> None:
+    cfg = config()
+    scene, cal, _, solution = measured_cycle(cfg)
+    frames = verification_frames(scene, solution)
+    far = cal.T_C_R0 @ solution.motion @ Transform.from_translation(0.0, 0.0, 200.0)
+    with pytest.raises(MarkersInvalid, match="tool markers"):
+        measure_tool(frames, cfg, far)
