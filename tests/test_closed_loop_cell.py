@@ -185,3 +185,25 @@ async def test_a_cell_without_tool_markers_writes_12_registers_and_is_unchanged(
         assert "Verifying" not in states
         assert not recorded(cell, schemas.VERIFICATION) and not recorded(cell, schemas.DRIFT)
         assert not any("loop" in m["values"] for m in recorded(cell, schemas.PLC_OUT))  # type: ignore[operator]
+
+
+async def test_resets_home_looks_for_drift_before_calibrated(honest: SimCell) -> None:
+    """A camera bumped while the cell is in Fault: RESET's HOME is followed by the drift
+    check (fault 15 from Reset), not by READY."""
+    op, plc, scene = honest.operator, honest.sims.plc, honest.sims.scene
+    await op.calibrate()
+    await op.ready()
+    honest.sims.robot.inject("err", code=17, text="joint 3 soft limit")
+    op.place_casting(honest.cfg.recipes[RECIPE])
+    plc.set_valve_code(RECIPE)
+    await plc.command(Command.START)
+    assert (await op.in_state(State.Fault)).fault_code == FaultCode.ROBOT_ERROR
+    honest.sims.robot.clear()
+    scene.T_C_R0 = Transform.from_rpy(3.0, -2.0, 0.0, 0.0, 0.0, 0.3) @ scene.T_C_R0
+    homes = len(honest.sims.motions("HOME"))
+    await plc.command(Command.RESET)
+    await op.in_state(State.Reset)
+    block = await op.in_state(State.Fault, State.Calibrated)
+    assert block.state == State.Fault and block.fault_code == FaultCode.CALIBRATION_DRIFT
+    assert len(honest.sims.motions("HOME")) == homes + 1
+    assert not block.status & (StatusBit.CALIBRATED | StatusBit.READY)
