@@ -27,7 +27,7 @@ BUFFER_BYTES = 256 * 1024
 _CHUNK = 64 * 1024
 #: a refused connection is read (and its request discarded) for this long at most,
 #: and this many at once: a flood of connections costs no more
-_REFUSED_LINGER = 1.0
+_REFUSED_LINGER = 5.0
 _MAX_REFUSED = 16
 _REFUSED = "refused"
 #: how often deadlines are looked at while any is pending
@@ -71,6 +71,8 @@ class ClientGate:
         self._thread: threading.Thread | None = None
         #: refused connections being read to their end, with the time they are closed anyway
         self._refused: dict[socket.socket, float] = {}
+        #: refused connections whose request has not been read whole yet: what came so far
+        self._unanswered: dict[socket.socket, bytearray] = {}
         #: client sides whose server has not answered yet, with their handshake deadline
         self._handshakes: dict[_Side, float] = {}
         #: the client side of every connection relayed now (a parked socket is in no
@@ -119,7 +121,7 @@ class ClientGate:
                     elif isinstance(key.data, _Side):
                         self._service(key.data, events)
                 except Exception:  # the gate outlives any one connection's surprise
-                    log.exception("live gate step failed")
+                    log.exception("live_gate_step_failed")
                     if isinstance(key.data, _Side):
                         self._drop(key.data)
             self._expire()
@@ -130,13 +132,13 @@ class ClientGate:
         except (BlockingIOError, InterruptedError):
             return
         except OSError as err:  # out of file descriptors: try again at the next connection
-            log.warning("live view cannot accept a connection", error=str(err))
+            log.warning("live_accept_failed", error=str(err))
             return
         client.setblocking(False)
         if self.stats.clients >= self._max_clients:
             self.stats.rejected += 1
             self._refuse(client)
-            log.warning("live view client refused: too many clients",
+            log.warning("live_client_refused_too_many",
                         peer=str(address[0]), max_clients=self._max_clients,
                         key="live.max_clients")
             return
@@ -144,7 +146,7 @@ class ClientGate:
             upstream = socket.create_connection(self._upstream, timeout=1.0)
         except OSError as err:
             client.close()
-            log.error("live view server does not answer on loopback", error=str(err))
+            log.error("live_server_not_answering", error=str(err))
             return
         upstream.setblocking(False)
         for sock in (client, upstream):
@@ -157,30 +159,41 @@ class ClientGate:
         self._interest(b)
         self.stats.clients += 1
         self.stats.accepted += 1
-        log.info("live view client connected", peer=str(address[0]), clients=self.stats.clients)
+        log.info("live_client_connected", peer=str(address[0]), clients=self.stats.clients)
 
     def _refuse(self, sock: socket.socket) -> None:
-        """Answer 503 and read what the client sent until it hangs up (closing with its
-        request unread would reset the connection before it reads the answer)."""
-        with contextlib.suppress(OSError):
-            sock.send(_REFUSAL)
-            sock.shutdown(socket.SHUT_WR)
+        """Read the client's request, answer 503 once it is whole, then read until the
+        client hangs up: an answer sent before the request arrived, or a close with the
+        request unread, resets the connection before the client reads the answer."""
         if len(self._refused) >= _MAX_REFUSED:
             self._close_refused(next(iter(self._refused)))
         self._refused[sock] = time.monotonic() + _REFUSED_LINGER
+        self._unanswered[sock] = bytearray()
         self._selector.register(sock, selectors.EVENT_READ, _REFUSED)
+
+    def _answer_refused(self, sock: socket.socket) -> None:
+        if self._unanswered.pop(sock, None) is not None:
+            with contextlib.suppress(OSError):
+                sock.send(_REFUSAL)
+                sock.shutdown(socket.SHUT_WR)
 
     def _drain_refused(self, sock: socket.socket) -> None:
         try:
-            if sock.recv(_CHUNK):
-                return
+            data = sock.recv(_CHUNK)
         except (BlockingIOError, InterruptedError):
             return
         except OSError:
-            pass
-        self._close_refused(sock)
+            data = b""
+        request = self._unanswered.get(sock)
+        if data and request is not None:
+            request += data
+            if b"\r\n\r\n" in request or len(request) > _CHUNK:
+                self._answer_refused(sock)
+        if not data:
+            self._close_refused(sock)
 
     def _close_refused(self, sock: socket.socket) -> None:
+        self._answer_refused(sock)  # best effort for a client that never finished asking
         del self._refused[sock]
         self._selector.unregister(sock)
         sock.close()
@@ -192,7 +205,7 @@ class ClientGate:
                 self._close_refused(sock)
         for side, deadline in list(self._handshakes.items()):
             if now > deadline:
-                log.warning("live view client dropped: no WebSocket handshake",
+                log.warning("live_client_dropped_no_handshake",
                             seconds=HANDSHAKE_SECONDS)
                 self._drop(side)
 
@@ -251,4 +264,4 @@ class ClientGate:
             with contextlib.suppress(OSError):
                 s.sock.close()
         self.stats.clients -= 1
-        log.info("live view client left", clients=self.stats.clients)
+        log.info("live_client_left", clients=self.stats.clients)
