@@ -20,7 +20,9 @@ TYPES: dict[str, Any] = {
     schemas.SOLUTION: payloads.Solution, schemas.CALIBRATION: payloads.CalibrationEvent,
     schemas.ROBOT_LINES: payloads.RobotLine, schemas.ROBOT_MOTION: payloads.Motion,
     schemas.FAULT: payloads.Fault, schemas.CYCLE: payloads.CycleSummary,
-    schemas.RECIPES: payloads.RecipeTable, schemas.ROBOT_LINK: payloads.RobotLink}
+    schemas.RECIPES: payloads.RecipeTable, schemas.ROBOT_LINK: payloads.RobotLink,
+    schemas.DRIFT: payloads.ClosedLoopCheck, schemas.VERIFICATION: payloads.ClosedLoopCheck,
+    schemas.CORRECTION: payloads.ClosedLoopCheck}
 
 
 def test_every_cellctl_topic_has_a_codec_and_only_the_foxglove_views_have_none() -> None:
@@ -50,6 +52,8 @@ def recording(tmp_path_factory: pytest.TempPathFactory) -> Path:
             cell.cycle(code, outcome)  # type: ignore[arg-type]
         recorder.plc("out", {"state": 2, "status": 1})
         recorder.set_recipes(config.recipes_json(), "new-sha", "old-sha", None)
+        for kind in ("drift", "verification", "correction"):  # a closed-loop cell's
+            recorder.closed_loop("c1", kind, {"position_mm": 0.2})  # type: ignore[arg-type]
     assert recorder.path is not None
     return recorder.path
 

@@ -17,6 +17,7 @@ from cellctl.states import (
     CalibrationDone,
     Cancel,
     CellMachine,
+    CorrectionNeeded,
     CycleEnded,
     CycleStarted,
     FaultInput,
@@ -39,6 +40,8 @@ from cellctl.states import (
     StatusBit,
     Stop,
     Transitioned,
+    Verified,
+    Verify,
     VerifyHome,
     WeldDoneCmd,
 )
@@ -65,6 +68,7 @@ def at_home(calibrated: bool = True) -> CellMachine:
 
 def machine_in(state: State) -> CellMachine:
     m = at_home(calibrated=state != State.Idle)
+    m.closed_loop = state == State.Verifying
     path: dict[State, list[states.Input]] = {
         State.Idle: [],
         State.Calibrated: [],
@@ -72,6 +76,7 @@ def machine_in(state: State) -> CellMachine:
         State.Moving: [StartCmd(RECIPE), Measured(OAT)],
         State.AwaitingWeld: [StartCmd(RECIPE), Measured(OAT), MotionDone()],
         State.Reset: [StartCmd(RECIPE), Measured(OAT), MotionDone(), WeldDoneCmd()],
+        State.Verifying: [StartCmd(RECIPE), Measured(OAT), MotionDone()],
         State.Fault: [FaultInput(FaultCode.MOCAP_LOST, "test")],
     }
     for inp in path[state]:
@@ -87,7 +92,7 @@ def kinds(effects: list[states.Effect]) -> list[type]:
 def test_state_register_values_are_the_contracts() -> None:
     assert {s.name: int(s) for s in State} == {
         "Idle": 0, "Calibrated": 1, "Measuring": 2, "Moving": 3, "AwaitingWeld": 4,
-        "Reset": 5, "Fault": 9,
+        "Reset": 5, "Verifying": 6, "Fault": 9,
     }
     assert [int(b) for b in StatusBit] == [1, 2, 4, 8, 16, 32, 64, 128]
 
@@ -130,7 +135,8 @@ def test_a_fault_from_each_state_stops_first(state: State) -> None:
     else:
         assert eff[1] == Cancel() and raised[0].state == state
         assert m.fault_code == FaultCode.ROBOT_ERROR
-    in_cycle = state in (State.Measuring, State.Moving, State.AwaitingWeld, State.Reset)
+    in_cycle = state in (State.Measuring, State.Moving, State.Verifying, State.AwaitingWeld,
+                         State.Reset)
     ended = [e for e in eff if isinstance(e, CycleEnded)]
     assert ended == ([CycleEnded(False, FaultCode.ROBOT_ERROR, "ERR 12 collision")]
                      if in_cycle else [])
@@ -331,6 +337,7 @@ def test_every_input_is_defined_in_every_state(state: State, trigger_type: type)
         Measured: Measured(OAT), MotionDone: MotionDone(), HomeDone: HomeDone(),
         HomeChecked: HomeChecked(True, "x"),
         HealthChanged: HealthChanged(False, False, False, "x"),
+        Verified: Verified(0.1, 0.01), CorrectionNeeded: CorrectionNeeded(OAT, 1.0, 0.1),
     }
     m = machine_in(state)
     m.handle(samples[trigger_type])  # never a MachineError
@@ -391,19 +398,21 @@ inputs = st.one_of(
     st.just(CalibrationDone()), st.just(Measured(OAT)), st.just(MotionDone()),
     st.just(HomeDone()), st.builds(HomeChecked, st.booleans(), st.just("random")),
     st.builds(HealthChanged, st.booleans(), st.booleans(), st.booleans(), st.just("random")),
+    st.just(Verified(0.1, 0.01)), st.just(CorrectionNeeded(OAT, 1.0, 0.1)),
 )
 
 
 @settings(max_examples=400, deadline=None)
 @given(calibrated=st.booleans(), start_safety=bits, required=st.booleans(),
-       sequence=st.lists(inputs, max_size=60))
+       closed_loop=st.booleans(), sequence=st.lists(inputs, max_size=60))
 def test_random_sequences_never_move_outside_the_rules(
-    calibrated: bool, start_safety: Safety, required: bool, sequence: list[states.Input]
+    calibrated: bool, start_safety: Safety, required: bool, closed_loop: bool,
+    sequence: list[states.Input],
 ) -> None:
     m = CellMachine(recipes=frozenset({RECIPE}), calibrated=calibrated, safety=start_safety,
-                    recording_required=required)
+                    recording_required=required, closed_loop=closed_loop)
     m.take_effects()
-    moves_this_cycle = 0
+    moves_this_cycle = corrections = 0
     faulted_since_start = False
     for inp in sequence:
         before = m.state
@@ -412,7 +421,13 @@ def test_random_sequences_never_move_outside_the_rules(
         for e in eff:
             if isinstance(e, Move | HomeMove):
                 assert m.safety.all_ok, f"{e} with safety {m.safety}"
-            if isinstance(e, Move):
+            if isinstance(e, Move) and e.corrective:
+                # a correction: only a closed-loop cell's verification asks for one, in 6
+                assert closed_loop and isinstance(inp, CorrectionNeeded)
+                assert before == m.state == State.Verifying and not faulted_since_start
+                corrections += 1
+                assert corrections <= m.max_corrections
+            elif isinstance(e, Move):
                 assert isinstance(inp, Measured) and before == State.Measuring
                 assert was_calibrated and not faulted_since_start
                 moves_this_cycle += 1
@@ -423,7 +438,9 @@ def test_random_sequences_never_move_outside_the_rules(
             if isinstance(e, CycleStarted):
                 assert before == State.Calibrated and m.ready is False
                 assert m.recording_ok or not required, "no cycle starts unrecorded"
-                moves_this_cycle, faulted_since_start = 0, False
+                moves_this_cycle, corrections, faulted_since_start = 0, 0, False
+            if isinstance(e, Transitioned) and e.dest == State.Verifying:
+                assert closed_loop and before == State.Moving
         if any(isinstance(e, FaultRaised) for e in eff):
             assert isinstance(eff[0], Stop)
             faulted_since_start = True
@@ -498,3 +515,98 @@ def test_reset_while_the_robot_link_is_down_is_ignored() -> None:
     assert eff == [Ignored("reset", State.Fault, why)]
     m.handle(HEALTHY)
     assert kinds(m.handle(ResetCmd())) == [HomeMove, Transitioned] and m.state == State.Reset
+
+
+# --- Verifying (state 6): a cell with tool markers --------------------------------------
+
+
+def verifying() -> CellMachine:
+    m = machine_in(State.Verifying)
+    assert m.closed_loop and m.corrections == 0
+    return m
+
+
+def test_an_open_loop_cell_never_verifies() -> None:
+    m = machine_in(State.AwaitingWeld)
+    assert not m.closed_loop and m.state == State.AwaitingWeld
+
+
+def test_motion_done_verifies_then_in_position() -> None:
+    m = at_home()
+    m.closed_loop = True
+    m.handle(StartCmd(RECIPE))
+    m.handle(Measured(OAT))
+    eff = m.handle(MotionDone())
+    assert m.state == State.Verifying and Verify(RECIPE, OAT, 0) in eff
+    assert m.status & StatusBit.BUSY and not m.status & StatusBit.IN_POSITION
+    eff = m.handle(Verified(0.2, 0.05))
+    assert m.state == State.AwaitingWeld and m.status & StatusBit.IN_POSITION
+    assert not any(isinstance(e, Move | HomeMove) for e in eff)
+
+
+def test_a_correction_is_a_corrective_move_in_state_6_then_verified_again() -> None:
+    m = verifying()
+    corrected = Oat(10.5, -5.0, -100.0, 1.0, 2.0, 3.1)
+    eff = m.handle(CorrectionNeeded(corrected, 1.2, 0.3))
+    assert eff == [Move(corrected, corrective=True)] and m.state == State.Verifying
+    assert m.corrections == 1 and m.target == corrected
+    assert m.handle(MotionDone()) == [Verify(RECIPE, corrected, 1)]
+    m.handle(CorrectionNeeded(OAT, 0.8, 0.1))
+    m.handle(MotionDone())
+    assert m.corrections == 2
+    # no correction left: POSITION_NOT_REACHED, STOP first, nothing moves, no weld
+    eff = m.handle(CorrectionNeeded(corrected, 0.7, 0.1))
+    assert isinstance(eff[0], Stop) and m.state == State.Fault
+    assert m.fault_code == FaultCode.POSITION_NOT_REACHED
+    assert not any(isinstance(e, Move) for e in eff)
+    ended = next(e for e in eff if isinstance(e, CycleEnded))
+    assert ended.fault == FaultCode.POSITION_NOT_REACHED
+
+
+def test_a_correction_waits_for_no_safety_bit() -> None:
+    m = verifying()
+    m.safety = Safety(True, False, True)
+    eff = m.handle(CorrectionNeeded(OAT, 1.0, 0.1))
+    assert m.state == State.Fault and m.fault_code == FaultCode.GUARD_OPEN
+    assert not any(isinstance(e, Move) for e in eff)
+
+
+@pytest.mark.parametrize("bits", [Safety(False, True, True), Safety(True, False, True),
+                                  Safety(True, True, False)])
+def test_verifying_keeps_every_safety_rule_of_moving(bits: Safety) -> None:
+    m = verifying()
+    eff = m.handle(SafetyInput(bits))
+    assert m.state == State.Fault and isinstance(eff[0], Stop) and eff[1] == Cancel()
+
+
+@pytest.mark.parametrize("inp", [StartCmd(RECIPE), WeldDoneCmd(), ResetCmd(), CalibrateCmd(),
+                                 Measured(OAT), HomeDone(), CalibrationDone(),
+                                 HomeChecked(True, "x")])
+def test_commands_and_stale_answers_are_ignored_in_verifying(inp: states.Input) -> None:
+    m = verifying()
+    eff = m.handle(inp)
+    assert m.state == State.Verifying and kinds(eff) == [Ignored]
+
+
+def test_a_confirmed_drift_drops_the_calibration_until_calibrate() -> None:
+    m = at_home()
+    m.closed_loop = True
+    m.handle(StartCmd(RECIPE))
+    eff = m.handle(FaultInput(FaultCode.CALIBRATION_DRIFT, "drift"))
+    assert isinstance(eff[0], Stop) and not any(isinstance(e, Move) for e in eff)
+    assert m.state == State.Fault and not m.calibrated
+    assert not m.status & (StatusBit.CALIBRATED | StatusBit.READY)
+    eff = m.handle(ResetCmd())  # clears the fault, not the drift
+    assert HomeMove(check_drift=False) in eff
+    m.handle(HomeDone())
+    assert m.state == State.Idle and not m.ready and not m.status & StatusBit.CALIBRATED
+    assert kinds(m.handle(StartCmd(RECIPE)))[:2] == [Stop, Cancel]  # NOT_CALIBRATED
+    assert m.fault_code == FaultCode.NOT_CALIBRATED
+
+
+def test_resets_home_checks_the_drift_in_a_closed_loop_cell() -> None:
+    m = machine_in(State.Fault)
+    m.closed_loop = True
+    assert HomeMove(check_drift=True) in m.handle(ResetCmd())
+    m = machine_in(State.Fault)
+    assert HomeMove(check_drift=False) in m.handle(ResetCmd())

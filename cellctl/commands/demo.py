@@ -2,13 +2,17 @@
 
 PLC, robot and motion-capture simulators start on loopback (free ports), the controller
 runs on the reference cell (examples/cell.toml, shipped in the package) pointed at them,
-and the simulated PLC drives it as an operator would. Each phase prints one line; a
-table closes the run with, per cycle, the motion sent, the positioning error against the
-simulated truth and the cycle time. `--fault` takes one cycle down the fault path and
-back (RESET). Exit 1 when a cycle fails; Ctrl-C or SIGTERM stop it cleanly (the
-recording is closed) with exit 130 or 143. `--live` serves the live Foxglove view
-(`[live]` defaults, ws://127.0.0.1:8765) during the demo and after it until Ctrl-C (then
-the exit code is the demo's), and writes the cell's Foxglove layout next to the log.
+and the simulated PLC drives it as an operator would. By default the cell has tool
+markers (closed loop) and the robot is honest (a seeded 1-2 mm absolute error):
+each cycle prints the error after the first move, after the corrections, and the drift
+at home; `--open-loop` runs the same cell and robot without tool markers. Each phase
+prints one line; a table closes the run with, per cycle, the motion sent, the positioning
+error against the simulated truth and the cycle time. `--fault` takes one cycle down the
+fault path and back (RESET; `drift` bumps the simulated camera, then calibrates again).
+Exit 1 when a cycle fails; Ctrl-C or SIGTERM stop it cleanly (the recording is closed)
+with exit 130 or 143. `--live` serves the live Foxglove view (`[live]` defaults,
+ws://127.0.0.1:8765) during the demo and after it until Ctrl-C (then the exit code is the
+demo's), and writes the cell's Foxglove layout next to the log.
 """
 
 from __future__ import annotations
@@ -30,6 +34,7 @@ from cellctl.demo import (
     CycleReport,
     FaultKind,
     SimCell,
+    closed_loop_reference,
     reference_config_path,
     sim_cell,
     summary_table,
@@ -39,6 +44,7 @@ from cellctl.live import ListenError
 from cellctl.live.layout import layout_json
 from cellctl.logs import configure_logging
 from cellctl.runtime import stamp
+from cellctl.sim.robot import RobotErrorModel
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -48,7 +54,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--fault", choices=sorted(FAULTS),
                         help="take one cycle down this fault path, then RESET")
     parser.add_argument("--seed", type=argtypes.non_negative_int, default=0,
-                        help="seed of the casting poses and the marker noise (default 0)")
+                        help="seed of the casting poses, the marker noise and the robot's "
+                        "error (default 0)")
+    parser.add_argument("--open-loop", action="store_true",
+                        help="the same cell and honest robot without tool markers: one MOVE, "
+                        "no verification, no correction")
     parser.add_argument("--live", action="store_true",
                         help="serve the live Foxglove view (ws://127.0.0.1:8765) during the "
                              "demo and after it, until Ctrl-C")
@@ -78,9 +88,13 @@ def run(args: argparse.Namespace) -> int:
     if problem:
         print(f"cellctl demo: {problem}", file=sys.stderr)
         return 2
+    if args.fault == "drift" and args.open_loop:
+        print("cellctl demo: --fault drift needs the tool markers: drop --open-loop",
+              file=sys.stderr)
+        return 2
     live = args.live or args.live_port is not None
-    return asyncio.run(demo(args.cycles, args.logs, args.fault, args.seed, live=live,
-                            live_port=args.live_port))
+    return asyncio.run(demo(args.cycles, args.logs, args.fault, args.seed, args.open_loop,
+                            live=live, live_port=args.live_port))
 
 
 def _with_live(base: CellConfig, port: int | None) -> CellConfig:
@@ -118,7 +132,8 @@ async def _run_cycles(cell: SimCell, cycles: int, fault: FaultKind | None,
 
 
 async def demo(cycles: int, logs: Path, fault: FaultKind | None, seed: int,
-               live: bool = False, live_port: int | None = None) -> int:
+               open_loop: bool = False, live: bool = False,
+               live_port: int | None = None) -> int:
     """Run the demo; Ctrl-C or SIGTERM stops it cleanly and the exit code is 128 + the
     signal number (with `live`, once the cycles are done, it is the end the demo waits for:
     the exit code is then the demo's). A signal cancels the cycles only, never the
@@ -144,11 +159,13 @@ async def demo(cycles: int, logs: Path, fault: FaultKind | None, seed: int,
     with log_file.open("w", encoding="utf-8") as stream, \
             tempfile.TemporaryDirectory(prefix="cellctl-demo-") as state:
         configure_logging("info", json=True, stream=stream)
-        base = load_config(reference_config_path(), log_warnings=False)
+        base = (load_config(reference_config_path(), log_warnings=False) if open_loop
+                else closed_loop_reference(Path(state)))
         if live:
             base = _with_live(base, live_port)
         try:
-            async with sim_cell(base, state_dir=Path(state), log_dir=logs, seed=seed) as cell:
+            async with sim_cell(base, state_dir=Path(state), log_dir=logs, seed=seed,
+                                robot_error=RobotErrorModel(seed=seed)) as cell:
                 recording = cell.runtime.recording
                 _announce_live(cell, logs)
                 if not stopped_by:  # a signal during start-up: straight to the close
@@ -174,8 +191,13 @@ async def demo(cycles: int, logs: Path, fault: FaultKind | None, seed: int,
     ok = len(reports) == cycles and all(r.ok for r in reports)
     errors = [r.error_mm for r in reports if r.error_mm is not None]
     if errors:
-        print(f"positioning error: mean {np.mean(errors):.2f} mm, max {max(errors):.2f} mm "
-              f"(the recipes' tolerance: {tolerance_text(base)})")
+        print(f"positioning error{'' if open_loop else ' after the corrections'}: mean "
+              f"{np.mean(errors):.2f} mm, max {max(errors):.2f} mm (the recipes' tolerance: "
+              f"{tolerance_text(base)})")
+    firsts = [r.first_mm for r in reports if r.first_mm is not None]
+    if firsts:
+        print(f"error after the first move (what an open-loop cell would weld): mean "
+              f"{np.mean(firsts):.2f} mm, max {max(firsts):.2f} mm")
     print(f"recording: {recording} (cellctl info / cellctl replay read it); "
           f"log: {log_file}")
     if stopped_by:

@@ -30,7 +30,8 @@ GENESIS = "0" * 64
 CHAINED_TOPICS = frozenset({schemas.TRANSITION, schemas.PLC_IN, schemas.PLC_OUT, schemas.MOCAP,
                             schemas.SOLUTION, schemas.CALIBRATION, schemas.ROBOT_LINES,
                             schemas.ROBOT_MOTION, schemas.ROBOT_LINK, schemas.FAULT,
-                            schemas.RECIPES})
+                            schemas.RECIPES, schemas.DRIFT, schemas.VERIFICATION,
+                            schemas.CORRECTION})
 CHAIN_FIELD = "chain"
 _DOMAIN = b"cellctl.chain.v1\n"
 

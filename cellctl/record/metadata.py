@@ -29,7 +29,8 @@ FORMAT_VERSIONS: dict[int, str] = {
        "solutions up to issue 10 without used_frames and with rejected frames as text",
     2: "format_version 2: typed payloads, /cell/recipes, the summary's unrecorded_cycles, "
        "solutions with used_frames and rejected frames as {frame, reason}, PING/PONG as "
-       "/robot/link summaries, the hash chain (the summary's chain field, chain metadata)",
+       "/robot/link summaries, the hash chain (the summary's chain field, chain metadata), "
+       "the closed loop's /closed_loop/* topics and the summary's closed_loop field",
 }
 #: the version this cellctl writes
 FORMAT_VERSION = max(FORMAT_VERSIONS)

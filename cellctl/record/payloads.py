@@ -30,7 +30,9 @@ from cellctl.record.chain import ChainField
 from cellctl.record.metadata import FORMAT_VERSION
 from cellctl.transform import FloatArray, Oat
 
-Window = Literal["calibration", "measure"]
+#: verify, drift: a closed-loop cell's verification window and second look at home
+Window = Literal["calibration", "measure", "verify", "drift"]
+ClosedLoopKind = Literal["drift", "verification", "correction"]
 Direction = Literal["tx", "rx"]
 MotionKind = Literal["move", "home", "stop"]
 CycleResult = Literal["ok", "fault", "aborted"]
@@ -155,6 +157,18 @@ class CycleSummary(TypedDict):
     duration_s: NotRequired[float | None]
     unrecorded_cycles: NotRequired[int]
     chain: NotRequired[ChainField]  #: the hash chain link it seals (cellctl.record.chain)
+    #: a cell with tool markers: achieved_mm, achieved_deg, corrections, drift_mm, ...
+    closed_loop: NotRequired[dict[str, Any]]
+
+
+class ClosedLoopCheck(TypedDict):
+    """/closed_loop/drift, /closed_loop/verification, /closed_loop/correction (a cell with
+    tool markers): `check` is closed_loop.drift_dict(...), Verification.to_dict() or the
+    correction, each with the fields docs/audits.md lists (the runtime adds look, frames,
+    commanded, corrections, tolerances and `within`)."""
+
+    cycle_id: str | None
+    check: dict[str, Any]
 
 
 class RecipeTable(TypedDict):
@@ -342,7 +356,8 @@ def _plc(d: dict[str, Any]) -> PlcValues:
     return d  # type: ignore[return-value]
 
 
-_MOCAP: Spec = (("cycle_id", _ID), ("window", frozenset({"calibration", "measure"})),
+_MOCAP: Spec = (("cycle_id", _ID),
+                ("window", frozenset({"calibration", "measure", "verify", "drift"})),
                 ("frame", (int,)), ("t_source", _NUMBER), ("t_receive", _NUMBER))
 
 
@@ -413,7 +428,8 @@ _SUMMARY: Spec = (("cycle_id", (str,)), ("result", frozenset({"ok", "fault", "ab
                   ("ended", _OPTIONAL_TIME), ("phases", (dict, _Absent)),
                   ("fault", (dict, type(None), _Absent)),
                   ("duration_s", (int, float, type(None), _Absent)),
-                  ("unrecorded_cycles", (int, _Absent)), ("chain", (dict, _Absent)))
+                  ("unrecorded_cycles", (int, _Absent)), ("chain", (dict, _Absent)),
+                  ("closed_loop", (dict, _Absent)))
 _FAULT_INFO: Spec = (("reason", (str,)), ("name", (str, _Absent)), ("code", (int, _Absent)))
 
 
@@ -438,6 +454,14 @@ def _recipes(d: dict[str, Any]) -> RecipeTable:
     return d  # type: ignore[return-value]
 
 
+_CLOSED_LOOP: Spec = (("cycle_id", _ID), ("check", (dict,)))
+
+
+def _closed_loop(d: dict[str, Any]) -> ClosedLoopCheck:
+    _check(d, _CLOSED_LOOP)
+    return d  # type: ignore[return-value]
+
+
 TRANSITION = Codec(schemas.TRANSITION, _transition)
 PLC_IN = Codec(schemas.PLC_IN, _plc)
 PLC_OUT = Codec(schemas.PLC_OUT, _plc)
@@ -450,11 +474,16 @@ ROBOT_MOTION = Codec(schemas.ROBOT_MOTION, _motion)
 FAULT = Codec(schemas.FAULT, _fault)
 CYCLE = Codec(schemas.CYCLE, _summary)
 RECIPES = Codec(schemas.RECIPES, _recipes)
+DRIFT = Codec(schemas.DRIFT, _closed_loop)
+VERIFICATION = Codec(schemas.VERIFICATION, _closed_loop)
+CORRECTION = Codec(schemas.CORRECTION, _closed_loop)
+CLOSED_LOOP: dict[ClosedLoopKind, Codec[ClosedLoopCheck]] = {
+    "drift": DRIFT, "verification": VERIFICATION, "correction": CORRECTION}
 
 #: the codec of every cellctl topic (the Foxglove topics have none: see the docstring)
 CODECS: dict[str, Codec[Any]] = {c.topic: c for c in (
     TRANSITION, PLC_IN, PLC_OUT, MOCAP, SOLUTION, CALIBRATION, ROBOT_LINES, ROBOT_MOTION,
-    FAULT, CYCLE, RECIPES, ROBOT_LINK)}
+    FAULT, CYCLE, RECIPES, ROBOT_LINK, DRIFT, VERIFICATION, CORRECTION)}
 
 
 # -- older format versions -------------------------------------------------------------------

@@ -51,6 +51,8 @@ from cellctl.record.chain import PrunedFile
 from cellctl.record.metadata import RunMetadata
 from cellctl.record.payloads import (
     CalibrationEvent,
+    ClosedLoopCheck,
+    ClosedLoopKind,
     Codec,
     Direction,
     Fault,
@@ -461,6 +463,13 @@ class Recorder:
         message: Solution = {"cycle_id": cycle_id, "valve_code": int(valve_code),
                              "recipe": recipe, "solution": solution, "calibration": calibration}
         self._put(payloads.SOLUTION, message, t_ns)
+
+    def closed_loop(self, cycle_id: str | None,
+                    kind: ClosedLoopKind,
+                    check: dict[str, Any], *, t_ns: int | None = None) -> None:
+        """A closed-loop cell's drift check, verification or correction (issue 12)."""
+        message: ClosedLoopCheck = {"cycle_id": cycle_id, "check": check}
+        self._put(payloads.CLOSED_LOOP[kind], message, t_ns)
 
     def calibration_result(self, cycle_id: str | None, result: dict[str, Any] | None,
                            error: str | None, *, t_ns: int | None = None) -> None:
