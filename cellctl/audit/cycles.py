@@ -159,6 +159,7 @@ class Assembler:
         self.done: set[str] = set()
         self.late = 0  #: messages for a cycle already handed out
         self.reused: list[str] = []  #: cycle ids that two cycles carried (renamed id#2...)
+        self.continued: set[str] = set()  #: ids whose first message was not their START
         self.active_calibration: dict[str, Any] | None = None
         self.context: FileContext | None = None
         self._shared: list[Any] = []  #: recent distinct recipes and calibrations
@@ -207,6 +208,8 @@ class Assembler:
                 name = f"{cycle_id}#{n}"
             if n > 1:
                 self.reused.append(cycle_id)
+            if not begins:
+                self.continued.add(cycle_id)
             cycle = self.open[cycle_id] = CycleRecord(
                 name, self.context, msg.log_time, self.active_calibration)
         _add(cycle, topic, d)

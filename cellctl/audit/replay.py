@@ -11,10 +11,14 @@ from __future__ import annotations
 
 import csv
 import io
+import itertools
 import json
 import math
+import multiprocessing
+import os
 from collections import Counter
 from collections.abc import Callable, Iterable, Sequence
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
@@ -27,6 +31,7 @@ from cellctl.record.reader import ReadReport, RecordingReader
 from cellctl.record.rotation import FILE_SUFFIX, recording_files
 
 _BATCH = 512
+_NICE = 10  #: added to the niceness of replay's worker processes
 _RESULT_WIDTH = 60
 
 Progress = Callable[[int, int, int], None]  # (file index, files, cycles so far)
@@ -161,8 +166,33 @@ def audit_row(cycle: CycleRecord, check: Check) -> AuditRow:
 
 
 def replay(paths: Sequence[Path | str], filters: Filters | None = None, *, full: bool = False,
-           progress: Progress | None = None) -> ReplayResult:
-    """Read `paths` in order, assemble the cycles, filter and verify them."""
+           progress: Progress | None = None, jobs: int = 1) -> ReplayResult:
+    """Read `paths` in order, assemble the cycles, filter and verify them; `jobs` > 1 reads
+    and verifies the files in that many processes, with the same result as one."""
+    files = [Path(p) for p in paths]
+    parts = _in_parallel(files, filters, full, jobs, progress) if jobs > 1 else None
+    if parts is None:
+        parts = [_read(files, filters, full, progress)]
+    return _result(parts)
+
+
+@dataclass
+class _Part:
+    """What reading a run of files found, and what the next run of files depends on."""
+
+    rows: list[AuditRow]
+    reports: list[ReadReport]
+    problems: list[str]
+    late: int
+    reused: list[str]
+    ids: set[str]  #: every cycle id handed out
+    continued: set[str]  #: ids whose first message here was not their START
+    calibrated_first: bool  #: the first file's metadata names a calibration
+    calibrated_last: bool  #: a calibration was in force at the end
+
+
+def _read(paths: Sequence[Path], filters: Filters | None, full: bool,
+          progress: Progress | None, first: int = 0, total: int = 0) -> _Part:
     keep = (filters or Filters()).keep
     verifier = Verifier(full=full)
     assembler = Assembler()
@@ -170,6 +200,7 @@ def replay(paths: Sequence[Path | str], filters: Filters | None = None, *, full:
     reports: list[ReadReport] = []
     problems: list[str] = []
     pending: list[CycleRecord] = []
+    calibrated_first = False
 
     def verify_pending() -> None:
         rows.extend(audit_row(c, v) for c, v in
@@ -182,12 +213,14 @@ def replay(paths: Sequence[Path | str], filters: Filters | None = None, *, full:
             verify_pending()
 
     feed = assembler.feed
-    for index, path in enumerate(map(Path, paths)):
+    for index, path in enumerate(paths, first):
         reader = RecordingReader(path, topics=TOPICS)
         started = False
         for batch in reader.batches():  # a chunk at a time: a cycle's messages, mostly
             if not started:  # metadata records precede the first message
                 assembler.start_file(_context(path, reader, problems))
+                calibrated_first = calibrated_first or (
+                    index == first and assembler.active_calibration is not None)
                 started = True
             for msg in batch:
                 try:
@@ -199,16 +232,56 @@ def replay(paths: Sequence[Path | str], filters: Filters | None = None, *, full:
                 if ended:
                     take(ended)
             if progress is not None:
-                progress(index, len(paths), len(rows) + len(pending))
+                progress(index, total or len(paths), len(rows) + len(pending))
         reports.append(reader.report)
     take(assembler.finish())
     verify_pending()
-    if assembler.late:
-        problems.append(f"{assembler.late} messages came for cycles already ended")
+    return _Part(rows, reports, problems, assembler.late, assembler.reused, assembler.done,
+                 assembler.continued, calibrated_first,
+                 assembler.active_calibration is not None)
+
+
+def _result(parts: Sequence[_Part]) -> ReplayResult:
+    rows = [r for part in parts for r in part.rows]
+    problems = [p for part in parts for p in part.problems]
+    late = sum(part.late for part in parts)
+    if late:
+        problems.append(f"{late} messages came for cycles already ended")
+    reused = [c for part in parts for c in part.reused]
     notes = [f"cycle id {c} was used by more than one cycle: the later ones are {c}#2, ..."
-             for c in dict.fromkeys(assembler.reused)]
+             for c in dict.fromkeys(reused)]
     rows.sort(key=lambda r: r.started)
-    return ReplayResult(rows, reports, problems, notes)
+    return ReplayResult(rows, [f for part in parts for f in part.reports], problems, notes)
+
+
+def _in_parallel(paths: Sequence[Path], filters: Filters | None, full: bool, jobs: int,
+                 progress: Progress | None) -> list[_Part] | None:
+    """One file per task in `jobs` processes at a lower priority; None when a file depends
+    on the one before (a cycle across the split, a cycle id again, a calibration carried
+    over without the metadata naming it): then one process reads them in order."""
+    if len(paths) < 2:
+        return None
+    parts: list[_Part] = []
+    with ProcessPoolExecutor(max_workers=min(jobs, len(paths)), initializer=_lower_priority,
+                             mp_context=multiprocessing.get_context("fork")) as pool:
+        tasks = [pool.submit(_read, [p], filters, full, None, i, len(paths))
+                 for i, p in enumerate(paths)]
+        for index, task in enumerate(tasks):
+            parts.append(task.result())
+            if progress is not None:
+                progress(index, len(paths), sum(len(p.rows) for p in parts))
+    seen: set[str] = set()
+    for before, part in itertools.pairwise(parts):
+        seen |= before.ids
+        if (part.ids & seen or part.continued & seen
+                or (part.ids and before.calibrated_last and not part.calibrated_first)):
+            return None
+    return parts
+
+
+def _lower_priority() -> None:
+    """An audit on the cell PC yields the CPU to the controller."""
+    os.nice(_NICE)
 
 
 def _context(path: Path, reader: RecordingReader, problems: list[str]) -> FileContext:

@@ -16,18 +16,13 @@ import time
 from datetime import datetime
 from pathlib import Path
 
+from cellctl.argtypes import positive_int
 from cellctl.audit.replay import Filters, expand_paths, replay, table, to_csv, to_json, totals
 from cellctl.commands import recording_problem
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("paths", nargs="+", type=Path, metavar="FILE|DIR",
-                        help="recordings, or directories of them")
-    parser.add_argument("--since", type=_when, metavar="TIME",
-                        help="only cycles started at or after TIME (ISO 8601; local if no zone)")
-    parser.add_argument("--until", type=_when, metavar="TIME",
-                        help="only cycles started before TIME")
-    parser.add_argument("--valve", type=int, metavar="CODE", help="only this valve code")
+    add_selection(parser)
     parser.add_argument("--faults-only", action="store_true", help="only cycles that did not "
                         "end ok")
     parser.add_argument("--full", action="store_true",
@@ -36,6 +31,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "('-': stdout, instead of the table)")
     parser.add_argument("--csv", type=Path, metavar="FILE", help="write the audit as CSV "
                         "('-': stdout, instead of the table)")
+
+
+def default_jobs() -> int:
+    """The CPUs this process may use less one (the controller's), at least 1."""
+    return max(1, len(os.sched_getaffinity(0)) - 1)
+
+
+def add_selection(parser: argparse.ArgumentParser) -> None:
+    """The recordings, the filters and --jobs: what replay, report and export share."""
+    parser.add_argument("paths", nargs="+", type=Path, metavar="FILE|DIR",
+                        help="recordings, or directories of them")
+    parser.add_argument("--jobs", type=positive_int, default=default_jobs(), metavar="N",
+                        help="verify files in N processes at a lower priority (default: the "
+                             "CPU count less one, at least 1: %(default)s here)")
+    parser.add_argument("--since", type=_when, metavar="TIME",
+                        help="only cycles started at or after TIME (ISO 8601; local if no zone)")
+    parser.add_argument("--until", type=_when, metavar="TIME",
+                        help="only cycles started before TIME")
+    parser.add_argument("--valve", type=int, metavar="CODE", help="only this valve code")
 
 
 def _when(text: str) -> float:
@@ -107,7 +121,7 @@ def run(args: argparse.Namespace) -> int:
     progress = _Progress() if sys.stderr.isatty() else None
     filters = Filters(since=args.since, until=args.until, valve=args.valve,
                       faults_only=args.faults_only)
-    result = replay(paths, filters, full=args.full, progress=progress)
+    result = replay(paths, filters, full=args.full, progress=progress, jobs=args.jobs)
     if progress is not None:
         progress.done()
     to_stdout = "-" in (str(args.json), str(args.csv))
