@@ -17,7 +17,7 @@ import math
 import multiprocessing
 import os
 from collections import Counter
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from datetime import datetime
@@ -69,6 +69,13 @@ class AuditRow:
     fault: str
     verdict: Verdict
     detail: str
+    # typed figures for the report and the export (cellctl.audit.report, .export)
+    fault_code: int | None = None
+    fault_name: str | None = None
+    duration_s: float | None = None  #: the cycle's time, start to end
+    residual_max_mm: float | None = None  #: the largest marker residual of the solve
+    achieved_mm: float | None = None  #: closed loop: the plate's error measured after the move
+    achieved_deg: float | None = None
 
     @property
     def time(self) -> str:
@@ -145,7 +152,10 @@ def audit_row(cycle: CycleRecord, check: Check) -> AuditRow:
         rms = cycle.solved.get("rms_mm")
         frames = cycle.measure
     move = cycle.move()
-    phases = (cycle.summary.get("phases") if cycle.summary else None) or {}
+    summary: Mapping[str, Any] | None = cycle.summary  # later formats add fields to it
+    phases = (summary.get("phases") if summary else None) or {}
+    residuals = [r for r in map(_number, (cycle.solved.get("residuals_mm") or {}).values())
+                 if r is not None]
     return AuditRow(
         cycle_id=cycle.cycle_id,
         file=cycle.context.path.name,
@@ -162,7 +172,21 @@ def audit_row(cycle: CycleRecord, check: Check) -> AuditRow:
         fault=_fault_text(cycle.fault),
         verdict=check[0],
         detail=check[1],
+        fault_code=cycle.fault_code,
+        fault_name=cycle.fault_name,
+        duration_s=(_number(summary.get("duration_s")) if summary else None) or (
+            math.fsum(phases.values()) if phases else None),
+        residual_max_mm=max(residuals, default=None),
+        achieved_mm=_number(summary.get("achieved_mm")) if summary else None,
+        achieved_deg=_number(summary.get("achieved_deg")) if summary else None,
     )
+
+
+def _number(value: Any) -> float | None:
+    """A finite recorded number (not a bool), else None."""
+    if isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value):
+        return float(value)
+    return None
 
 
 def replay(paths: Sequence[Path | str], filters: Filters | None = None, *, full: bool = False,
