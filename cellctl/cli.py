@@ -36,6 +36,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "replay": ("cellctl.commands.replay", "audit and re-verify recorded cycles"),
     "info": ("cellctl.commands.info", "summarise recordings (span, cycles, faults)"),
     "recover": ("cellctl.commands.recover", "copy what a damaged recording holds"),
+    "report": ("cellctl.commands.report", "write an audit report with charts (one HTML file)"),
+    "export": ("cellctl.commands.export", "write the audit as a table (Parquet or CSV)"),
 }
 
 #: exit codes (README, "Exit codes")

@@ -17,7 +17,16 @@ from datetime import datetime
 from pathlib import Path
 
 from cellctl.argtypes import positive_int
-from cellctl.audit.replay import Filters, expand_paths, replay, table, to_csv, to_json, totals
+from cellctl.audit.replay import (
+    Filters,
+    ReplayResult,
+    expand_paths,
+    replay,
+    table,
+    to_csv,
+    to_json,
+    totals,
+)
 from cellctl.commands import recording_problem
 
 
@@ -107,23 +116,37 @@ def _error(args: argparse.Namespace, problems: list[str]) -> int:
     return 1
 
 
+def recordings(named: list[Path]) -> tuple[list[Path], list[str]]:
+    """The recordings the command line names (directories expanded), or what is wrong."""
+    problems = [p for p in (recording_problem(p) for p in named if not p.is_dir()) if p]
+    if problems:
+        return [], problems
+    paths = expand_paths(named)
+    if not paths:
+        return [], [f"no recordings (*.mcap) found in {', '.join(str(p) for p in named)}"]
+    return paths, []
+
+
+def audit(args: argparse.Namespace, paths: list[Path]) -> ReplayResult:
+    """The replay the command line asks for (add_selection's options), with progress."""
+    progress = _Progress() if sys.stderr.isatty() else None
+    filters = Filters(since=args.since, until=args.until, valve=args.valve,
+                      faults_only=getattr(args, "faults_only", False))
+    result = replay(paths, filters, full=getattr(args, "full", False), progress=progress,
+                    jobs=args.jobs)
+    if progress is not None:
+        progress.done()
+    return result
+
+
 def run(args: argparse.Namespace) -> int:
     outputs = [output_problem("--json", args.json), output_problem("--csv", args.csv)]
     if any(outputs):
         return _error(args, [p for p in outputs if p])
-    named = [recording_problem(p) for p in args.paths if not p.is_dir()]
-    if any(named):
-        return _error(args, [p for p in named if p])
-    paths = expand_paths(args.paths)
-    if not paths:
-        where = ", ".join(str(p) for p in args.paths)
-        return _error(args, [f"no recordings (*.mcap) found in {where}"])
-    progress = _Progress() if sys.stderr.isatty() else None
-    filters = Filters(since=args.since, until=args.until, valve=args.valve,
-                      faults_only=args.faults_only)
-    result = replay(paths, filters, full=args.full, progress=progress, jobs=args.jobs)
-    if progress is not None:
-        progress.done()
+    paths, problems = recordings(args.paths)
+    if problems:
+        return _error(args, problems)
+    result = audit(args, paths)
     to_stdout = "-" in (str(args.json), str(args.csv))
     if args.json is not None:
         _write(args.json, to_json(result))
