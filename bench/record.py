@@ -8,12 +8,18 @@
 3. replay of N recorded cycles (default 10,000; 2 % markers invalid, 1 % out of limits,
    1 % e-stopped): cycles verified per second, median of 3 runs (target >= 2,000/s),
    beside a bare read of the same file with mcap's own reader (the ratio), and the
-   --full path on a sample.
+   --full path on a sample;
+4. parallel replay: the same number of cycles split over several files of one run,
+   replayed with 1 and with N jobs (`replay --jobs`, default N = the CPU count), each
+   beside a bare mcap read of the files (target: N jobs close to N times one);
+5. `cellctl report` over the N recorded cycles: the replay and the page (target < 10 s
+   for 10,000 cycles).
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import sys
 import tempfile
@@ -27,7 +33,7 @@ from typing import Any
 import numpy as np
 from mcap.reader import make_reader
 
-from cellctl.audit.replay import replay
+from cellctl.audit.replay import expand_paths, replay, to_json
 from cellctl.record import Recorder, RunMetadata
 
 # the synthetic cell is a test fixture (tests/synthetic.py), not part of the package
@@ -138,11 +144,14 @@ def streaming_cpu(log_dir: Path | None, seconds: float = 5.0, rate: float = 200.
     return Streaming(100.0 * cpu / wall, 100.0 * writer / wall, caller / n * 1e6)
 
 
-def make_cycles(log_dir: Path, cycles: int) -> Path:
+def make_cycles(log_dir: Path, cycles: int, split_bytes: int | None = None) -> Path:
+    """`cycles` cycles of one run in `log_dir` (split into files of `split_bytes`); returns
+    the last file."""
     config = example_config()
     codes = sorted(config.recipes)
     mix: list[Outcome] = ["ok"] * 96 + ["markers"] * 2 + ["limits", "estop"]
-    with Recorder(log_dir, _metadata()) as recorder:
+    split = {} if split_bytes is None else {"split_bytes": split_bytes}
+    with Recorder(log_dir, _metadata(), **split) as recorder:
         cell = SyntheticCell(recorder, config, drain_every=50)
         cell.calibrate()
         for i in range(cycles):
@@ -158,10 +167,59 @@ def bare_read(path: Path) -> tuple[float, int]:
     return time.perf_counter() - t0, n
 
 
+def parallel_replay(log_dir: Path, cycles: int, jobs: int, files: int = 8) -> None:
+    """Replay one run split into `files` files with 1 and `jobs` jobs (median of 3 each)."""
+    make_cycles(log_dir, cycles, split_bytes=max(64 * 1024, cycles * 4500 // files))
+    paths = expand_paths([log_dir])
+    bare = sum(bare_read(p)[0] for p in paths)
+    rates: dict[int, float] = {}
+    outputs = []
+    for n in (1, jobs):
+        times = []
+        for _ in range(3):
+            t0 = time.perf_counter()
+            result = replay(paths, jobs=n)
+            times.append(time.perf_counter() - t0)
+        assert result.ok, result.problems
+        outputs.append(to_json(result))
+        dt = statistics.median(times)
+        rates[n] = len(result.rows) / dt
+        print(f"replay --jobs {n}: {len(result.rows)} cycles in {len(paths)} files, {dt:.2f} s "
+              f"= {rates[n]:.0f} cycles/s, median of 3; replay / bare read = {dt / bare:.2f}")
+    assert outputs[0] == outputs[-1], "--jobs changed the result"
+    print(f"speed-up with {jobs} jobs: {rates[jobs] / rates[1]:.2f}x "
+          f"(bare mcap read of the files: {bare:.2f} s, one process)")
+
+
+def report_time(path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from cellctl.audit.report import render
+
+    t0 = time.perf_counter()
+    result = replay([path])
+    t1 = time.perf_counter()
+    page = render(result)
+    t2 = time.perf_counter()
+    print(f"report of {len(result.rows)} cycles: {t2 - t0:.2f} s (replay {t1 - t0:.2f} s, "
+          f"page {t2 - t1:.2f} s, {len(page) / 1e6:.1f} MB; target < 10 s)")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--cycles", type=int, default=10_000)
+    parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
+    parser.add_argument("--only", choices=("parallel", "report"),
+                        help="only this part (the others take minutes)")
     args = parser.parse_args()
+    if args.only:
+        with tempfile.TemporaryDirectory() as tmp:
+            if args.only == "parallel":
+                parallel_replay(Path(tmp), args.cycles, args.jobs)
+            else:
+                report_time(make_cycles(Path(tmp), args.cycles))
+        return
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
         cpu_ms, caller_ms = recording_cost(root / "cost")
@@ -195,6 +253,8 @@ def main() -> None:
         full = replay([small], full=True)
         dt = time.perf_counter() - t0
         print(f"replay --full: {len(full.rows) / dt:.0f} cycles/s on {len(full.rows)} cycles")
+        report_time(path)
+        parallel_replay(root / "parallel", args.cycles, args.jobs)
 
 
 if __name__ == "__main__":
