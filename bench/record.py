@@ -197,13 +197,14 @@ def report_time(path: Path) -> None:
     matplotlib.use("Agg")
     from cellctl.audit.report import render
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     result = replay([path])
-    t1 = time.perf_counter()
+    t1, c1 = time.perf_counter(), time.process_time()
     page = render(result)
-    t2 = time.perf_counter()
+    t2, c2 = time.perf_counter(), time.process_time()
     print(f"report of {len(result.rows)} cycles: {t2 - t0:.2f} s (replay {t1 - t0:.2f} s, "
-          f"page {t2 - t1:.2f} s, {len(page) / 1e6:.1f} MB; target < 10 s)")
+          f"page {t2 - t1:.2f} s, {len(page) / 1e6:.1f} MB; target < 10 s); CPU time "
+          f"{c2 - c0:.2f} s (replay {c1 - c0:.2f} s, page {c2 - c1:.2f} s)")
 
 
 def main() -> None:

@@ -123,12 +123,16 @@ def _values(rows: Iterable[AuditRow], get: Callable[[AuditRow], float | None]) -
 # -- charts ------------------------------------------------------------------------------------
 
 _WIDE, _HIGH = 9.0, 2.8  # inches at 72 dpi in the SVG
+_DOTS = 500  #: up to this many points a chart marks each one; beyond, the line alone
 
 
 def _figure(height: float = _HIGH) -> Figure:
     from matplotlib.figure import Figure  # the Agg canvas; no pyplot, no display
 
-    fig = Figure(figsize=(_WIDE, height), layout="constrained")
+    fig = Figure(figsize=(_WIDE, height))
+    # fixed margins: a layout engine would lay the text out again and again (most of the
+    # page's time)
+    fig.subplots_adjust(left=0.08, right=0.92, bottom=0.6 / height, top=1 - 0.35 / height)
     return fig
 
 
@@ -158,7 +162,8 @@ def i_chart(rows: Sequence[AuditRow], title: str) -> tuple[str, ControlLimits] |
     fig = _figure()
     ax = fig.add_subplot()
     t = _times(points)
-    ax.plot(t, values, color="#1f5f99", linewidth=0.7, marker=".", markersize=2)
+    ax.plot(t, values, color="#1f5f99", linewidth=0.7,
+            marker="." if len(values) <= _DOTS else None, markersize=2)
     for y, style in ((limits.mean, "-"), (limits.upper, "--"), (limits.lower, "--")):
         ax.axhline(y, color="#444" if style == "-" else "#c33", linestyle=style, linewidth=0.9)
     out = limits.outside(values)
@@ -188,7 +193,7 @@ def pareto_chart(faults: Sequence[tuple[str, int]]) -> str:
     ax = fig.add_subplot()
     labels, counts = [f for f, _ in faults], [n for _, n in faults]
     ax.bar(range(len(counts)), counts, color="#c8702a")
-    ax.set_xticks(range(len(labels)), labels, rotation=20, ha="right", fontsize=8)
+    ax.set_xticks(range(len(labels)), labels, fontsize=8)
     ax.set_ylabel("faults")
     share = ax.twinx()
     cumulative = np.cumsum(counts) / sum(counts) * 100
