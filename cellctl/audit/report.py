@@ -181,7 +181,8 @@ def calibration_chart(rows: Sequence[AuditRow]) -> str | None:
         return None
     fig = _figure(2.4)
     ax = fig.add_subplot()
-    ax.plot(_times(points), _values(points, lambda r: r.rms_mm), "o-", color="#1f5f99", markersize=3)
+    ax.plot(_times(points), _values(points, lambda r: r.rms_mm), "o-", color="#1f5f99",
+            markersize=3)
     ax.set_title("Calibration RMS residual", fontsize=10)
     ax.set_ylabel("mm")
     fig.autofmt_xdate()
