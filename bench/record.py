@@ -12,13 +12,19 @@
 4. the hash chain and the head signature on the writer thread: us per cycle for the
    chain alone (every message of a recorded cycle folded, its summary sealed, the head
    record built) and with one Ed25519 signature a cycle (a real cell's cycles are longer
-   than the recorder's one signature a second), target < 50 us a cycle.
+   than the recorder's one signature a second), target < 50 us a cycle;
+5. parallel replay: the same number of cycles split over several files of one run,
+   replayed with 1 and with N jobs (`replay --jobs`, default N = the CPU count), each
+   beside a bare mcap read of the files (target: N jobs close to N times one);
+6. `cellctl report` over the N recorded cycles: the replay and the page (target < 10 s
+   for 10,000 cycles).
 """
 
 from __future__ import annotations
 
 import argparse
 import hashlib
+import os
 import statistics
 import sys
 import tempfile
@@ -32,7 +38,7 @@ from typing import Any
 import numpy as np
 from mcap.reader import make_reader
 
-from cellctl.audit.replay import replay
+from cellctl.audit.replay import expand_paths, replay, to_json
 from cellctl.record import Recorder, RunMetadata, schemas
 from cellctl.record.reader import RecordingReader
 from cellctl.record.trail import Trail, load_or_create_key
@@ -145,11 +151,14 @@ def streaming_cpu(log_dir: Path | None, seconds: float = 5.0, rate: float = 200.
     return Streaming(100.0 * cpu / wall, 100.0 * writer / wall, caller / n * 1e6)
 
 
-def make_cycles(log_dir: Path, cycles: int) -> Path:
+def make_cycles(log_dir: Path, cycles: int, split_bytes: int | None = None) -> Path:
+    """`cycles` cycles of one run in `log_dir` (split into files of `split_bytes`); returns
+    the last file."""
     config = example_config()
     codes = sorted(config.recipes)
     mix: list[Outcome] = ["ok"] * 96 + ["markers"] * 2 + ["limits", "estop"]
-    with Recorder(log_dir, _metadata()) as recorder:
+    split = {} if split_bytes is None else {"split_bytes": split_bytes}
+    with Recorder(log_dir, _metadata(), **split) as recorder:
         cell = SyntheticCell(recorder, config, drain_every=50)
         cell.calibrate()
         for i in range(cycles):
@@ -197,10 +206,60 @@ def chain_cost(path: Path, key_path: Path,
     return figures[0], figures[1], (time.perf_counter() - t0) / rounds * 1e6, len(cycle)
 
 
+def parallel_replay(log_dir: Path, cycles: int, jobs: int, files: int = 8) -> None:
+    """Replay one run split into `files` files with 1 and `jobs` jobs (median of 3 each)."""
+    make_cycles(log_dir, cycles, split_bytes=max(64 * 1024, cycles * 4500 // files))
+    paths = expand_paths([log_dir])
+    bare = sum(bare_read(p)[0] for p in paths)
+    rates: dict[int, float] = {}
+    outputs = []
+    for n in (1, jobs):
+        times = []
+        for _ in range(3):
+            t0 = time.perf_counter()
+            result = replay(paths, jobs=n)
+            times.append(time.perf_counter() - t0)
+        assert result.ok, result.problems
+        outputs.append(to_json(result))
+        dt = statistics.median(times)
+        rates[n] = len(result.rows) / dt
+        print(f"replay --jobs {n}: {len(result.rows)} cycles in {len(paths)} files, {dt:.2f} s "
+              f"= {rates[n]:.0f} cycles/s, median of 3; replay / bare read = {dt / bare:.2f}")
+    assert outputs[0] == outputs[-1], "--jobs changed the result"
+    print(f"speed-up with {jobs} jobs: {rates[jobs] / rates[1]:.2f}x "
+          f"(bare mcap read of the files: {bare:.2f} s, one process)")
+
+
+def report_time(path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from cellctl.audit.report import render
+
+    t0, c0 = time.perf_counter(), time.process_time()
+    result = replay([path])
+    t1, c1 = time.perf_counter(), time.process_time()
+    page = render(result)
+    t2, c2 = time.perf_counter(), time.process_time()
+    print(f"report of {len(result.rows)} cycles: {t2 - t0:.2f} s (replay {t1 - t0:.2f} s, "
+          f"page {t2 - t1:.2f} s, {len(page) / 1e6:.1f} MB; target < 10 s); CPU time "
+          f"{c2 - c0:.2f} s (replay {c1 - c0:.2f} s, page {c2 - c1:.2f} s)")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--cycles", type=int, default=10_000)
+    parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
+    parser.add_argument("--only", choices=("parallel", "report"),
+                        help="only this part (the others take minutes)")
     args = parser.parse_args()
+    if args.only:
+        with tempfile.TemporaryDirectory() as tmp:
+            if args.only == "parallel":
+                parallel_replay(Path(tmp), args.cycles, args.jobs)
+            else:
+                report_time(make_cycles(Path(tmp), args.cycles))
+        return
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
         cpu_ms, caller_ms = recording_cost(root / "cost")
@@ -238,6 +297,8 @@ def main() -> None:
         print(f"hash chain on the writer: {chain_us:.1f} us a cycle ({messages} messages; "
               f"SHA-256 alone over their bytes {sha_us:.1f} us), {signed_us:.1f} us with one "
               "head signature a cycle (target < 50 us)")
+        report_time(path)
+        parallel_replay(root / "parallel", args.cycles, args.jobs)
 
 
 if __name__ == "__main__":

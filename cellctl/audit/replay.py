@@ -13,10 +13,14 @@ from __future__ import annotations
 
 import csv
 import io
+import itertools
 import json
 import math
+import multiprocessing
+import os
 from collections import Counter
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
@@ -35,6 +39,7 @@ from cellctl.record.rotation import FILE_SUFFIX, recording_files
 from cellctl.record.schemas import CYCLE, RUN_METADATA
 
 _BATCH = 512
+_NICE = 10  #: added to the niceness of replay's worker processes
 _RESULT_WIDTH = 60
 
 Progress = Callable[[int, int, int], None]  # (file index, files, cycles so far)
@@ -76,6 +81,13 @@ class AuditRow:
     recovered: str = ""
     #: the hash chain's word on the cycle: "ok", a break, or "none" (a file without the chain)
     chain: str = "ok"
+    # typed figures for the report and the export (cellctl.audit.report, .export)
+    fault_code: int | None = None
+    fault_name: str | None = None
+    duration_s: float | None = None  #: the cycle's time, start to end
+    residual_max_mm: float | None = None  #: the largest marker residual of the solve
+    achieved_mm: float | None = None  #: closed loop: the plate's error measured after the move
+    achieved_deg: float | None = None
 
     @property
     def time(self) -> str:
@@ -158,7 +170,10 @@ def audit_row(cycle: CycleRecord, check: Check) -> AuditRow:
         rms = cycle.solved.get("rms_mm")
         frames = cycle.measure
     move = cycle.move()
-    phases = (cycle.summary.get("phases") if cycle.summary else None) or {}
+    summary: Mapping[str, Any] | None = cycle.summary  # later formats add fields to it
+    phases = (summary.get("phases") if summary else None) or {}
+    residuals = [r for r in map(_number, (cycle.solved.get("residuals_mm") or {}).values())
+                 if r is not None]
     return AuditRow(
         cycle_id=cycle.cycle_id,
         file=cycle.context.path.name,
@@ -176,15 +191,56 @@ def audit_row(cycle: CycleRecord, check: Check) -> AuditRow:
         verdict=check[0],
         detail=check[1],
         recovered=cycle.context.recovered,
+        fault_code=cycle.fault_code,
+        fault_name=cycle.fault_name,
+        duration_s=(_number(summary.get("duration_s")) if summary else None) or (
+            math.fsum(phases.values()) if phases else None),
+        residual_max_mm=max(residuals, default=None),
+        achieved_mm=_number(summary.get("achieved_mm")) if summary else None,
+        achieved_deg=_number(summary.get("achieved_deg")) if summary else None,
     )
 
 
+def _number(value: Any) -> float | None:
+    """A finite recorded number (not a bool), else None."""
+    if isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value):
+        return float(value)
+    return None
+
+
 def replay(paths: Sequence[Path | str], filters: Filters | None = None, *, full: bool = False,
-           progress: Progress | None = None, accept_recovered: bool = False,
+           progress: Progress | None = None, jobs: int = 1, accept_recovered: bool = False,
            public_key: Ed25519PublicKey | None = None) -> ReplayResult:
-    """Read `paths` in order, assemble the cycles, filter and verify them; recovered copies
-    fail the result unless `accept_recovered`; judge the hash chain over all of them (its
-    heads' signatures with `public_key`, when given)."""
+    """Read `paths` in order, assemble the cycles, filter and verify them; `jobs` > 1 reads
+    and verifies the files in that many processes, with the same result as one; recovered
+    copies fail the result unless `accept_recovered`; judge the hash chain over all of them
+    (its heads' signatures with `public_key`, when given)."""
+    files = [Path(p) for p in paths]
+    parts = _in_parallel(files, filters, full, jobs, progress) if jobs > 1 else None
+    if parts is None:
+        parts = [_read(files, filters, full, progress)]
+    return _result(parts, accept_recovered, public_key)
+
+
+@dataclass
+class _Part:
+    """What reading a run of files found, and what the next run of files depends on."""
+
+    rows: list[AuditRow]
+    reports: list[ReadReport]
+    problems: list[str]
+    late: int
+    reused: list[str]
+    ids: set[str]  #: every cycle id handed out
+    continued: set[str]  #: ids whose first message here was not their START
+    calibrated_first: bool  #: the first file's metadata names a calibration
+    calibrated_last: bool  #: a calibration was in force at the end
+    recovered: dict[str, str]  #: per recovered copy read (its path), its damage record
+    trails: list[chain_audit.FileTrail]  #: each file's chain as read back, in file order
+
+
+def _read(paths: Sequence[Path], filters: Filters | None, full: bool,
+          progress: Progress | None, first: int = 0, total: int = 0) -> _Part:
     keep = (filters or Filters()).keep
     verifier = Verifier(full=full)
     assembler = Assembler()
@@ -194,6 +250,7 @@ def replay(paths: Sequence[Path | str], filters: Filters | None = None, *, full:
     pending: list[CycleRecord] = []
     contexts: dict[Path, FileContext] = {}
     trails: list[chain_audit.FileTrail] = []
+    calibrated_first = False
 
     def verify_pending() -> None:
         rows.extend(audit_row(c, v) for c, v in
@@ -207,7 +264,7 @@ def replay(paths: Sequence[Path | str], filters: Filters | None = None, *, full:
 
     feed = assembler.feed
     chained = chain_audit.CHAINED_TOPICS
-    for index, path in enumerate(map(Path, paths)):
+    for index, path in enumerate(paths, first):
         reader = RecordingReader(path, topics=TOPICS | chain_audit.TOPICS)
         started = False
         trail = chain_audit.FileTrail(path, None)
@@ -216,6 +273,8 @@ def replay(paths: Sequence[Path | str], filters: Filters | None = None, *, full:
                 if not started:  # metadata records precede the first message
                     contexts[path] = _context(path, reader, problems)
                     assembler.start_file(contexts[path])
+                    calibrated_first = calibrated_first or (
+                        index == first and assembler.active_calibration is not None)
                     trail = chain_audit.FileTrail(path, _run_record(reader))
                     started = True
                 fold = trail.fold
@@ -235,7 +294,7 @@ def replay(paths: Sequence[Path | str], filters: Filters | None = None, *, full:
                     if ended:
                         take(ended)
                 if progress is not None:
-                    progress(index, len(paths), len(rows) + len(pending))
+                    progress(index, total or len(paths), len(rows) + len(pending))
         except OSError as err:  # one file's read error (gone, EIO): the others still replay
             reader.report.problem(f"read failed: {err.strerror or err}")
         if not started:  # no message of the audit's topics: the metadata still says what it is
@@ -247,23 +306,65 @@ def replay(paths: Sequence[Path | str], filters: Filters | None = None, *, full:
         trails.append(trail)
     take(assembler.finish())
     verify_pending()
-    if assembler.late:
-        problems.append(f"{assembler.late} messages came for cycles already ended")
-    notes = [f"cycle id {c} was used by more than one cycle: the later ones are {c}#2, ..."
-             for c in dict.fromkeys(assembler.reused)]
-    rows.sort(key=lambda r: r.started)
     recovered = {str(path): context.recovered for path, context in contexts.items()
                  if context.recovered}
-    chain = chain_audit.judge(trails, public_key)
-    unchained = {t.path.name for t in trails if t.previous is None}
+    return _Part(rows, reports, problems, assembler.late, assembler.reused, assembler.done,
+                 assembler.continued, calibrated_first,
+                 assembler.active_calibration is not None, recovered, trails)
+
+
+def _result(parts: Sequence[_Part], accept_recovered: bool = False,
+            public_key: Ed25519PublicKey | None = None) -> ReplayResult:
+    rows = [r for part in parts for r in part.rows]
+    problems = [p for part in parts for p in part.problems]
+    late = sum(part.late for part in parts)
+    if late:
+        problems.append(f"{late} messages came for cycles already ended")
+    reused = [c for part in parts for c in part.reused]
+    notes = [f"cycle id {c} was used by more than one cycle: the later ones are {c}#2, ..."
+             for c in dict.fromkeys(reused)]
+    rows.sort(key=lambda r: r.started)
+    recovered = {path: text for part in parts for path, text in part.recovered.items()}
+    chain = chain_audit.judge([t for part in parts for t in part.trails], public_key)
+    unchained = {t.path.name for part in parts for t in part.trails if t.previous is None}
     for row in rows:
         row.chain = chain.cycles.get(row.cycle_id, "none" if row.file in unchained else "ok")
-    return ReplayResult(rows, reports, problems, notes + chain.notes, recovered,
-                        accept_recovered, chain)
+    return ReplayResult(rows, [f for part in parts for f in part.reports], problems,
+                        notes + chain.notes, recovered, accept_recovered, chain)
 
 
 def _run_record(reader: RecordingReader) -> dict[str, str] | None:
     return next((data for name, data in reader.metadata if name == RUN_METADATA), None)
+
+
+def _in_parallel(paths: Sequence[Path], filters: Filters | None, full: bool, jobs: int,
+                 progress: Progress | None) -> list[_Part] | None:
+    """One file per task in `jobs` processes at a lower priority; None when a file depends
+    on the one before (a cycle across the split, a cycle id again, a calibration carried
+    over without the metadata naming it): then one process reads them in order."""
+    if len(paths) < 2:
+        return None
+    parts: list[_Part] = []
+    with ProcessPoolExecutor(max_workers=min(jobs, len(paths)), initializer=_lower_priority,
+                             mp_context=multiprocessing.get_context("fork")) as pool:
+        tasks = [pool.submit(_read, [p], filters, full, None, i, len(paths))
+                 for i, p in enumerate(paths)]
+        for index, task in enumerate(tasks):
+            parts.append(task.result())
+            if progress is not None:
+                progress(index, len(paths), sum(len(p.rows) for p in parts))
+    seen: set[str] = set()
+    for before, part in itertools.pairwise(parts):
+        seen |= before.ids
+        if (part.ids & seen or part.continued & seen
+                or (part.ids and before.calibrated_last and not part.calibrated_first)):
+            return None
+    return parts
+
+
+def _lower_priority() -> None:
+    """An audit on the cell PC yields the CPU to the controller."""
+    os.nice(_NICE)
 
 
 def _context(path: Path, reader: RecordingReader, problems: list[str]) -> FileContext:

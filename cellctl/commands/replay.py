@@ -19,20 +19,28 @@ import sys
 import time
 from datetime import datetime
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from cellctl.audit.replay import Filters, expand_paths, replay, table, to_csv, to_json, totals
+from cellctl.argtypes import positive_int
+from cellctl.audit.replay import (
+    Filters,
+    ReplayResult,
+    expand_paths,
+    replay,
+    table,
+    to_csv,
+    to_json,
+    totals,
+)
 from cellctl.commands import recording_problem
 from cellctl.record.trail import load_public_key
 
+if TYPE_CHECKING:
+    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("paths", nargs="+", type=Path, metavar="FILE|DIR",
-                        help="recordings, or directories of them")
-    parser.add_argument("--since", type=_when, metavar="TIME",
-                        help="only cycles started at or after TIME (ISO 8601; local if no zone)")
-    parser.add_argument("--until", type=_when, metavar="TIME",
-                        help="only cycles started before TIME")
-    parser.add_argument("--valve", type=int, metavar="CODE", help="only this valve code")
+    add_selection(parser)
     parser.add_argument("--faults-only", action="store_true", help="only cycles that did not "
                         "end ok")
     parser.add_argument("--full", action="store_true",
@@ -47,6 +55,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "('-': stdout, instead of the table)")
     parser.add_argument("--csv", type=Path, metavar="FILE", help="write the audit as CSV "
                         "('-': stdout, instead of the table)")
+
+
+def default_jobs() -> int:
+    """The CPUs this process may use less one (the controller's), at least 1."""
+    return max(1, len(os.sched_getaffinity(0)) - 1)
+
+
+def add_selection(parser: argparse.ArgumentParser) -> None:
+    """The recordings, the filters and --jobs: what replay, report and export share."""
+    parser.add_argument("paths", nargs="+", type=Path, metavar="FILE|DIR",
+                        help="recordings, or directories of them")
+    parser.add_argument("--jobs", type=positive_int, default=default_jobs(), metavar="N",
+                        help="verify files in N processes at a lower priority (default: the "
+                             "CPU count less one, at least 1: %(default)s here)")
+    parser.add_argument("--since", type=_when, metavar="TIME",
+                        help="only cycles started at or after TIME (ISO 8601; local if no zone)")
+    parser.add_argument("--until", type=_when, metavar="TIME",
+                        help="only cycles started before TIME")
+    parser.add_argument("--valve", type=int, metavar="CODE", help="only this valve code")
 
 
 def _when(text: str) -> float:
@@ -104,36 +131,52 @@ def _error(args: argparse.Namespace, problems: list[str]) -> int:
     return 1
 
 
+def recordings(named: list[Path]) -> tuple[list[Path], list[str]]:
+    """The recordings the command line names (directories expanded), or what is wrong.
+
+    An empty or non-MCAP file among others is replayed with them (the audit names it, and
+    fails, and every other file is still replayed); alone it is a bad argument."""
+    missing = [p for p in (recording_problem(p) for p in named
+                           if not p.is_dir() and not p.is_file()) if p]
+    if missing:
+        return [], missing
+    files = [recording_problem(p) for p in named if p.is_file()]
+    if files and all(files) and not any(p.is_dir() for p in named):
+        return [], [p for p in files if p]
+    paths = expand_paths(named)
+    if not paths:
+        return [], [f"no recordings (*.mcap) found in {', '.join(str(p) for p in named)}"]
+    return paths, []
+
+
+def audit(args: argparse.Namespace, paths: list[Path],
+          public_key: Ed25519PublicKey | None = None) -> ReplayResult:
+    """The replay the command line asks for (add_selection's options), with progress."""
+    progress = _Progress() if sys.stderr.isatty() else None
+    filters = Filters(since=args.since, until=args.until, valve=args.valve,
+                      faults_only=getattr(args, "faults_only", False))
+    result = replay(paths, filters, full=getattr(args, "full", False), progress=progress,
+                    jobs=args.jobs, accept_recovered=getattr(args, "accept_recovered", False),
+                    public_key=public_key)
+    if progress is not None:
+        progress.done()
+    return result
+
+
 def run(args: argparse.Namespace) -> int:
     outputs = [output_problem("--json", args.json), output_problem("--csv", args.csv)]
     if any(outputs):
         return _error(args, [p for p in outputs if p])
-    missing = [recording_problem(p) for p in args.paths if not p.is_dir() and not p.is_file()]
-    if any(missing):
-        return _error(args, [p for p in missing if p])
-    # an empty or non-MCAP file among others is replayed with them: the audit names it (and
-    # fails) and every other file is still replayed; only when nothing else is given is it
-    # a bad argument
-    named = [recording_problem(p) for p in args.paths if p.is_file()]
-    if named and all(named) and not any(p.is_dir() for p in args.paths):
-        return _error(args, [p for p in named if p])
+    paths, problems = recordings(args.paths)
+    if problems:
+        return _error(args, problems)
     public_key = None
     if args.public_key is not None:
         try:
             public_key = load_public_key(args.public_key)
         except (OSError, ValueError) as err:
             return _error(args, [f"--public-key: {err}"])
-    paths = expand_paths(args.paths)
-    if not paths:
-        where = ", ".join(str(p) for p in args.paths)
-        return _error(args, [f"no recordings (*.mcap) found in {where}"])
-    progress = _Progress() if sys.stderr.isatty() else None
-    filters = Filters(since=args.since, until=args.until, valve=args.valve,
-                      faults_only=args.faults_only)
-    result = replay(paths, filters, full=args.full, progress=progress,
-                    accept_recovered=args.accept_recovered, public_key=public_key)
-    if progress is not None:
-        progress.done()
+    result = audit(args, paths, public_key)
     to_stdout = "-" in (str(args.json), str(args.csv))
     if args.json is not None:
         _write(args.json, to_json(result))
