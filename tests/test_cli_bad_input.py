@@ -53,8 +53,13 @@ CASES = [
     ("replay {good} --csv {X}", ("dir", "unwritable-file"), "{X}"),
     ("recover {X} {tmp}/copy.mcap", ("missing", "empty", "dir", "foreign"), "{X}"),
     ("recover {good} {X}", ("dir", "unwritable-file"), "{X}"),
+    ("report {X} --out {tmp}/report.html", ("missing", "empty", "dir", "foreign"), "{X}"),
+    ("report {good} --out {X}", ("unwritable-html",), "{X}"),
+    ("export {X} --out {tmp}/cycles.csv", ("missing", "empty", "dir", "foreign"), "{X}"),
+    ("export {good} --out {X}", ("unwritable-csv",), "{X}"),
 ]
-UNWRITABLE = {"unwritable-dir": "/proc/nope", "unwritable-file": "/proc/nope/out"}
+UNWRITABLE = {"unwritable-dir": "/proc/nope", "unwritable-file": "/proc/nope/out",
+              "unwritable-html": "/proc/nope/report.html", "unwritable-csv": "/proc/nope/x.csv"}
 
 
 def _params() -> list[tuple[str, str, str]]:
