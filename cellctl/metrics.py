@@ -234,6 +234,10 @@ class Metrics:
         if drift_mm is not None:
             self._drift.set(drift_mm * M_PER_MM)
 
+    def drift(self, drift_mm: float) -> None:
+        """The calibration drift seen at the last check at home (a cell with tool markers)."""
+        self._drift.set(drift_mm * M_PER_MM)
+
     def plc_lost(self) -> None:
         self._plc_losses.inc()
 

@@ -9,6 +9,7 @@ from collections.abc import AsyncIterator
 from pathlib import Path
 
 import pytest
+from prometheus_client.parser import text_string_to_metric_families
 
 from cellctl.audit.replay import AuditRow, expand_paths, replay
 from cellctl.audit.verify import Verdict
@@ -110,6 +111,16 @@ async def test_corrections_converge_with_the_honest_robot(honest: SimCell) -> No
     row = replayed(honest)[-1]
     assert row.verdict == Verdict.VERIFIED, row.detail
     assert f"{len(checks)} verification(s) and {corrections} correction(s) re-derived" in row.detail
+    # the audit's row (report, export) and the metrics carry the achieved error and drift
+    assert row.achieved_mm == pytest.approx(checks[-1]["position_mm"])
+    assert row.achieved_deg == pytest.approx(checks[-1]["angle_deg"])
+    metrics = {s.name: s.value for f in text_string_to_metric_families(
+        honest.runtime.monitoring.metrics.render().decode()) for s in f.samples}
+    assert metrics["cellctl_positioning_error_meters_count"] == 1
+    assert metrics["cellctl_positioning_error_meters_sum"] == pytest.approx(
+        checks[-1]["position_mm"] / 1000)
+    assert metrics["cellctl_calibration_drift_meters"] == pytest.approx(
+        drifts[-1]["translation_mm"] / 1000)
 
 
 def replayed(cell: SimCell) -> list[AuditRow]:

@@ -172,6 +172,7 @@ def audit_row(cycle: CycleRecord, check: Check) -> AuditRow:
     move = cycle.move()
     summary: Mapping[str, Any] | None = cycle.summary  # later formats add fields to it
     phases = (summary.get("phases") if summary else None) or {}
+    loop = (summary.get("closed_loop") if summary else None) or {}  # a cell with tool markers
     residuals = [r for r in map(_number, (cycle.solved.get("residuals_mm") or {}).values())
                  if r is not None]
     return AuditRow(
@@ -196,8 +197,8 @@ def audit_row(cycle: CycleRecord, check: Check) -> AuditRow:
         duration_s=(_number(summary.get("duration_s")) if summary else None) or (
             math.fsum(phases.values()) if phases else None),
         residual_max_mm=max(residuals, default=None),
-        achieved_mm=_number(summary.get("achieved_mm")) if summary else None,
-        achieved_deg=_number(summary.get("achieved_deg")) if summary else None,
+        achieved_mm=_number(loop.get("achieved_mm")),
+        achieved_deg=_number(loop.get("achieved_deg")),
     )
 
 

@@ -280,7 +280,8 @@ class CycleJournal:
             self._count_unrecorded(summary)
             self.recorder.cycle_summary(summary)
             self.metrics.cycle_ended(result, residual_mm=None if cycle.solution is None
-                                     else cycle.solution["rms_mm"])
+                                     else cycle.solution["rms_mm"],
+                                     error_mm=(cycle.closed_loop or {}).get("achieved_mm"))
         elif not self._result_recorded:  # cut short (a fault, a shutdown): its end, its kind
             cut = self._run_fault
             self.recorder.calibration_result(
@@ -394,6 +395,7 @@ class CycleJournal:
         """A drift check at home (closed loop): on /closed_loop/drift and in the cycle."""
         self.recorder.closed_loop(self.run_id, "drift", check)
         self._loop_figures(drift_mm=check["translation_mm"], drift_level=check["level"])
+        self.metrics.drift(check["translation_mm"])
 
     def verification(self, result: dict[str, Any]) -> None:
         """A verification window's verdict: on /closed_loop/verification and in the cycle."""
