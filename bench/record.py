@@ -230,14 +230,14 @@ def parallel_replay(log_dir: Path, cycles: int, jobs: int, files: int = 8) -> No
           f"(bare mcap read of the files: {bare:.2f} s, one process)")
 
 
-def report_time(path: Path) -> None:
+def report_time(paths: list[Path]) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     from cellctl.audit.report import render
 
     t0, c0 = time.perf_counter(), time.process_time()
-    result = replay([path])
+    result = replay(paths)
     t1, c1 = time.perf_counter(), time.process_time()
     page = render(result)
     t2, c2 = time.perf_counter(), time.process_time()
@@ -258,7 +258,7 @@ def main() -> None:
             if args.only == "parallel":
                 parallel_replay(Path(tmp), args.cycles, args.jobs)
             else:
-                report_time(make_cycles(Path(tmp), args.cycles))
+                report_time(expand_paths([make_cycles(Path(tmp), args.cycles).parent]))
         return
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
@@ -271,21 +271,23 @@ def main() -> None:
               f"recorder {stream.process - base.process:.2f} % (its writer thread "
               f"{stream.writer:.2f} %; {stream.caller_us:.1f} us a frame in the caller)")
         t0 = time.perf_counter()
-        path = make_cycles(root / "replay", args.cycles)
+        paths = expand_paths([make_cycles(root / "replay", args.cycles).parent])
         print(f"recorded {args.cycles} solved cycles in {time.perf_counter() - t0:.1f} s "
-              f"({path.stat().st_size / 1e6:.1f} MB)")
-        bare, messages = bare_read(path)
+              f"({sum(p.stat().st_size for p in paths) / 1e6:.1f} MB in {len(paths)} files: "
+              "recording.split_chunks splits them)")
+        reads = [bare_read(p) for p in paths]
+        bare, messages = sum(r[0] for r in reads), sum(r[1] for r in reads)
         times = []
         for _ in range(3):
             t0 = time.perf_counter()
-            result = replay([path])
+            result = replay(paths)
             times.append(time.perf_counter() - t0)
             assert result.ok, result.problems
         dt, n = statistics.median(times), len(result.rows)
         print(f"replay: {n} cycles verified in {dt:.2f} s = {n / dt:.0f} cycles/s, median of 3 "
               f"({n / max(times):.0f}-{n / min(times):.0f}; target >= 2000/s); "
               f"{dict(result.counts)}")
-        print(f"bare mcap read of the same file: {messages} messages in {bare:.2f} s; "
+        print(f"bare mcap read of the same files: {messages} messages in {bare:.2f} s; "
               f"replay / bare read = {dt / bare:.2f}")
         sample = root / "sample"
         small = make_cycles(sample, min(1000, args.cycles))
@@ -297,7 +299,7 @@ def main() -> None:
         print(f"hash chain on the writer: {chain_us:.1f} us a cycle ({messages} messages; "
               f"SHA-256 alone over their bytes {sha_us:.1f} us), {signed_us:.1f} us with one "
               "head signature a cycle (target < 50 us)")
-        report_time(path)
+        report_time(paths)
         parallel_replay(root / "parallel", args.cycles, args.jobs)
 
 
