@@ -19,15 +19,13 @@ Run: `python bench/live.py` (about a minute).
 from __future__ import annotations
 
 import asyncio
-import base64
-import os
 import socket
-import struct
 import subprocess
 import sys
 import threading
 import time
 from collections.abc import Sequence
+from pathlib import Path
 
 import numpy as np
 import orjson
@@ -43,6 +41,9 @@ from cellctl.metrics import Metrics, MetricsServer, Sources, plc_figures
 from cellctl.record import foxglove, schemas
 from cellctl.record.payloads import encode
 from cellctl.sim.plc import PlcSim
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+import live_helpers
 
 SUBPROTOCOL = Subprotocol("foxglove.sdk.v1")
 PHASE_SECONDS = 10.0
@@ -204,21 +205,8 @@ def _subscribe_all(ids: list[int]) -> bytes:
 
 
 def stuck_client(port: int) -> socket.socket:
-    """Handshake, subscribe to every channel, never read again (as tests/test_live.py)."""
-    ids = _channel_ids(port)
-    sock = socket.create_connection(("127.0.0.1", port))
-    key = base64.b64encode(os.urandom(16)).decode()
-    sock.sendall((f"GET / HTTP/1.1\r\nHost: x\r\nUpgrade: websocket\r\n"
-                  f"Connection: Upgrade\r\nSec-WebSocket-Key: {key}\r\n"
-                  f"Sec-WebSocket-Version: 13\r\nSec-WebSocket-Protocol: {SUBPROTOCOL}\r\n\r\n"
-                  ).encode())
-    response = b""
-    while b"\r\n\r\n" not in response:
-        response += sock.recv(1)
-    payload, mask = _subscribe_all(ids), os.urandom(4)
-    sock.sendall(bytes([0x81, 0xFE]) + struct.pack(">H", len(payload)) + mask
-                 + bytes(b ^ mask[i % 4] for i, b in enumerate(payload)))
-    return sock
+    """Handshake, subscribe to every channel, never read again (tests/live_helpers.py's)."""
+    return live_helpers.stuck_client(port, _channel_ids(port))
 
 
 def _viewer(port: int, stop: threading.Event) -> threading.Thread:
