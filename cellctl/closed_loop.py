@@ -376,8 +376,9 @@ class CastingSeen:
 
     @classmethod
     def of(cls, solution: CycleSolution) -> CastingSeen:
-        points = np.array([solution.mean_markers[k] for k in solution.labels], dtype=float)
-        return cls(solution.T_C_V, points, solution.frames_used)
+        casting = solution.casting
+        points = np.array([casting.mean_markers[k] for k in casting.labels], dtype=float)
+        return cls(casting.pose, points, casting.frames_used)
 
 
 @dataclass(frozen=True, eq=False)

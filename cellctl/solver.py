@@ -167,6 +167,21 @@ class Measurement:
     def frames_used(self) -> int:
         return len(self.used)
 
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-safe, for the record: "used_frames" and "rejected" as [{"frame": i,
+        "reason": "..."}], so the audit reads which frames were used as data."""
+        return {
+            "pose": self.pose.to_list(),
+            "labels": list(self.labels),
+            "residuals_mm": dict(self.residuals_mm),
+            "rms_mm": self.rms_mm,
+            "frames_used": self.frames_used,
+            "used_frames": list(self.used),
+            "frames_total": self.frames_total,
+            "mean_markers": {k: list(v) for k, v in self.mean_markers.items()},
+            "rejected": [{"frame": r.frame, "reason": r.reason} for r in self.rejected],
+        }
+
 
 def _registered(avg: Averaged, body: Body, cfg: SolverConfig) -> Measurement:
     """Register a body's averaged markers; raises MarkersInvalid when they fail the checks.
@@ -476,42 +491,22 @@ def work_region(cfg: CellConfig, calibration: Calibration) -> Region | None:
 
 @dataclass(frozen=True, eq=False)
 class CycleSolution:
-    """One cycle's answer: the valve pose and the tool motion relative to home."""
+    """One cycle's answer: the casting measured and the tool motion relative to home."""
 
-    T_C_V: Transform
+    #: the casting over the window: its pose T_C_V, the fit and the frames it used
+    casting: Measurement
     #: T_R0R*, what the robot executes as HOME + TRANS(oat)
     motion: Transform
     oat: Oat
     rpy: Rpy
-    labels: tuple[str, ...]
-    residuals_mm: dict[str, float]
-    rms_mm: float
-    #: the frames of the window that were averaged
-    used: tuple[int, ...]
-    frames_total: int
-    mean_markers: dict[str, tuple[float, float, float]]
-    #: the frames of the window left out, with why
-    rejected: tuple[RejectedFrame, ...]
-
-    @property
-    def frames_used(self) -> int:
-        return len(self.used)
 
     def to_dict(self) -> dict[str, Any]:
-        """JSON-safe, for the cycle record."""
+        """JSON-safe, for the cycle record (recording format 3: the casting once)."""
         return {
-            "T_C_V": self.T_C_V.to_list(),
+            "casting": self.casting.to_dict(),
             "motion": self.motion.to_list(),
             "oat": self.oat._asdict(),
             "rpy": self.rpy._asdict(),
-            "labels": list(self.labels),
-            "residuals_mm": dict(self.residuals_mm),
-            "rms_mm": self.rms_mm,
-            "frames_used": self.frames_used,
-            "used_frames": list(self.used),
-            "frames_total": self.frames_total,
-            "mean_markers": {k: list(v) for k, v in self.mean_markers.items()},
-            "rejected": [{"frame": r.frame, "reason": r.reason} for r in self.rejected],
         }
 
 
@@ -546,19 +541,7 @@ def solve_cycle(
     rotation, translation = motions_batch(cal.rotation, cal.translation, m.pose.rotation,
                                           m.pose.translation, tool_target(recipe, cfg.tool))
     motion = Transform(rotation, translation)
-    solution = CycleSolution(
-        T_C_V=m.pose,
-        motion=motion,
-        oat=motion.to_oat(),
-        rpy=motion.to_rpy(),
-        labels=m.labels,
-        residuals_mm=m.residuals_mm,
-        rms_mm=m.rms_mm,
-        used=m.used,
-        frames_total=m.frames_total,
-        mean_markers=m.mean_markers,
-        rejected=m.rejected,
-    )
+    solution = CycleSolution(casting=m, motion=motion, oat=motion.to_oat(), rpy=motion.to_rpy())
     try:
         check_limits(motion, cfg.limits)
     except OutOfLimits as err:

@@ -2,7 +2,10 @@
 
 Every file here is made by the recorder (SyntheticCell) and then damaged, cut or recovered,
 or written by the plain mcap writer without cellctl's metadata; tests/data holds a small
-file of each format version (format-v1.mcap was written by the code at commit 82f9c85).
+file of each format version (format-v1.mcap was written by the code at commit 82f9c85;
+format-v2.mcap and format-v3.mcap by the recorder of their version, with SyntheticCell's
+calibrate(frames=30) then cycles 101 ok, 102 ok, 103 markers, 104 limits, 105 estop of
+frames=5: the same seed, so the same cycles in each).
 """
 
 from __future__ import annotations
@@ -11,7 +14,9 @@ import dataclasses
 import json
 import struct
 from pathlib import Path
+from typing import Any
 
+import numpy as np
 import pytest
 import zstandard
 from mcap.writer import Writer
@@ -252,6 +257,59 @@ def test_every_format_version_written_so_far_replays(version: int) -> None:
     # the older solutions are brought to today's shape, so the batch path takes them too
     moved = [r for r in result.rows if r.motion is not None]
     assert moved and all(r.detail == "re-solved (batch)" for r in moved)
+    # and the audit reads the fit from the one casting measurement, whatever the version
+    assert all(r.rms_mm is not None and r.residual_max_mm is not None for r in moved)
+
+
+def _solutions(version: int) -> list[dict[str, Any]]:
+    """The solutions of tests/data's file of `version`, decoded as the audit decodes them."""
+    from cellctl.record.reader import RecordingReader
+
+    codec = payloads.codecs_for(version)[schemas.SOLUTION]
+    reader = RecordingReader(DATA / f"format-v{version}.mcap", topics={schemas.SOLUTION})
+    return [codec.decode(m.data)["solution"] for m in reader]
+
+
+def _shape(value: Any) -> Any:
+    """The keys of `value`, nested: what a reader of it can rely on."""
+    return {k: _shape(v) for k, v in value.items()} if isinstance(value, dict) else None
+
+
+def test_every_version_s_solutions_are_read_in_one_shape_the_casting_held_once() -> None:
+    newest = _solutions(FORMAT_VERSION)
+    assert newest and all(set(s) == {"casting", "motion", "oat", "rpy"} for s in newest)
+    assert all({"pose", "rms_mm", "used_frames"} <= set(s["casting"]) for s in newest)
+    # the same cycles in each file: version 2 upgraded is exactly what version 3 wrote
+    assert _solutions(2) == newest
+    old = _solutions(1)  # an older solver: the same shape, the same fit to the last bits
+    assert [_shape(s) for s in old] == [_shape(s) for s in newest]
+    for before, now in zip(old, newest, strict=True):
+        assert before["casting"]["used_frames"] == now["casting"]["used_frames"]
+        np.testing.assert_allclose(before["casting"]["pose"], now["casting"]["pose"], atol=1e-9)
+        assert before["casting"]["rms_mm"] == pytest.approx(now["casting"]["rms_mm"], abs=1e-12)
+
+
+def test_a_version_2_solution_gives_its_top_level_fit_to_the_casting() -> None:
+    from cellctl.record.reader import RecordingReader
+
+    reader = RecordingReader(DATA / "format-v2.mcap", topics={schemas.SOLUTION})
+    raw = next(iter(reader)).data
+    old = json.loads(raw)["solution"]
+    assert "casting" not in old and "T_C_V" in old
+    upgraded = payloads.codecs_for(2)[schemas.SOLUTION].decode(raw)["solution"]
+    assert upgraded["casting"] == {"pose": old["T_C_V"], **{
+        k: old[k] for k in ("labels", "residuals_mm", "rms_mm", "frames_used", "used_frames",
+                            "frames_total", "mean_markers", "rejected")}}
+    assert {k: upgraded[k] for k in ("motion", "oat", "rpy")} == {
+        k: old[k] for k in ("motion", "oat", "rpy")}
+    # today's decode takes only today's shape: a version-2 solution in a version-3 file is
+    # refused, naming the field
+    with pytest.raises(ValueError, match=r"field 'solution\.casting' is missing"):
+        payloads.SOLUTION.decode(raw)
+    broken = json.loads(raw)
+    broken["solution"] = upgraded | {"casting": upgraded["casting"] | {"rms_mm": "0.1"}}
+    with pytest.raises(ValueError, match=r"field 'solution\.casting\.rms_mm' is '0\.1'"):
+        payloads.SOLUTION.decode(json.dumps(broken).encode())
 
 
 def test_a_version_1_file_has_no_format_version_and_its_solutions_are_upgraded() -> None:
@@ -262,15 +320,15 @@ def test_a_version_1_file_has_no_format_version_and_its_solutions_are_upgraded()
     assert reader.metadata and "format_version" not in dict(reader.metadata)[schemas.RUN_METADATA]
     old = json.loads(raw[0])["solution"]
     assert "used_frames" not in old
-    today = payloads.codecs_for(1)[schemas.SOLUTION].decode(raw[0])["solution"]
+    today = payloads.codecs_for(1)[schemas.SOLUTION].decode(raw[0])["solution"]["casting"]
     assert today["used_frames"] == list(range(old["frames_total"]))
     assert today["rejected"] == []
     stringly = json.loads(raw[0])
     stringly["solution"]["rejected"] = ["frame 2: markers 3.10 mm from the other frames'"]
     upgraded = payloads.codecs_for(1)[schemas.SOLUTION].decode(json.dumps(stringly).encode())
-    assert upgraded["solution"]["rejected"] == [
+    assert upgraded["solution"]["casting"]["rejected"] == [
         {"frame": 2, "reason": "markers 3.10 mm from the other frames'"}]
-    assert 2 not in upgraded["solution"]["used_frames"]
+    assert 2 not in upgraded["solution"]["casting"]["used_frames"]
     assert payloads.codecs_for(FORMAT_VERSION) == payloads.CODECS
 
 

@@ -61,7 +61,7 @@ def test_example_as_json_in_a_subprocess() -> None:
     result = subprocess.run(cmd, capture_output=True, text=True, timeout=60, check=False)
     assert result.returncode == 0, result.stderr
     doc = json.loads(result.stdout)
-    assert doc["fault"] is None and doc["solution"]["labels"] == ["A", "B", "C"]
+    assert doc["fault"] is None and doc["solution"]["casting"]["labels"] == ["A", "B", "C"]
     dist_mm, angle_deg = Transform.from_list(doc["solution"]["motion"]).distance_to(TRUTH)
     assert dist_mm < 1.0 and angle_deg < 0.2
 

@@ -146,7 +146,8 @@ def test_noise_free_motion_equals_independent_ground_truth(
         sol.motion.translation, recipe, cfg.tool,
     )  # fmt: skip
     assert oo < 1e-6 and rot < 1e-6
-    assert sol.labels == ("A", "B", "C") and sol.frames_used == 3 and sol.rms_mm < 1e-9
+    casting = sol.casting
+    assert casting.labels == ("A", "B", "C") and casting.frames_used == 3 and casting.rms_mm < 1e-9
 
 
 def test_tool_target_is_the_plate_target_times_inverse_plate_offset() -> None:
@@ -289,10 +290,10 @@ def test_a_window_with_bad_frames_reports_them_and_stays_json_safe() -> None:
     frames[2] = frames[2][:2]
     frames[5] = np.array([[math.nan, 0.0, 0.0]] * 4)
     sol = solve_cycle(frames, cfg.recipes[7], cal, cfg)
-    assert sol.frames_used == 8 and sol.frames_total == 10
-    assert [r.frame for r in sol.rejected] == [2, 5]
+    assert sol.casting.frames_used == 8 and sol.casting.frames_total == 10
+    assert [r.frame for r in sol.casting.rejected] == [2, 5]
     doc = json.loads(json.dumps(sol.to_dict(), allow_nan=False))
-    assert doc["oat"] == sol.oat._asdict() and doc["labels"] == ["A", "B", "C"]
+    assert doc["oat"] == sol.oat._asdict() and doc["casting"]["labels"] == ["A", "B", "C"]
     assert Transform.from_list(doc["motion"]).distance_to(sol.motion) == (0.0, 0.0)
 
 
@@ -315,14 +316,15 @@ def test_batch_re_solve_equals_the_per_cycle_solve() -> None:
                                   VALVE, 5, 0.4), cfg.recipes[7], cal, cfg)
             for _ in range(20)
         ]  # fmt: skip
-        means = np.array([[s.mean_markers[k] for k in "ABC"] for s in sols])
+        means = np.array([[s.casting.mean_markers[k] for k in "ABC"] for s in sols])
         batch = resolve_batch(means, cfg.recipes[7], cal, cfg)
         for i, s in enumerate(sols):
             assert (
                 max(Transform(batch.rotation[i], batch.translation[i]).distance_to(s.motion)) < 1e-9
             )
             np.testing.assert_allclose(batch.oat[i], list(s.oat), atol=1e-9)
-            np.testing.assert_allclose(batch.residuals[i], [s.residuals_mm[k] for k in "ABC"],
+            np.testing.assert_allclose(batch.residuals[i],
+                                       [s.casting.residuals_mm[k] for k in "ABC"],
                                        atol=1e-9)  # fmt: skip
 
 

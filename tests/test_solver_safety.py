@@ -114,7 +114,7 @@ def test_a_work_area_takes_the_casting_in_it_and_ignores_the_other() -> None:
     model = cfg.recipes[7].markers.points()
     sol = solve_cycle(window(rng, [target.apply(model), other.apply(model)]), cfg.recipes[7],
                       cal, cfg)  # fmt: skip
-    dt, dr = sol.T_C_V.distance_to(target)
+    dt, dr = sol.casting.pose.distance_to(target)
     assert dt < 1.0 and dr < 0.3
     # the target's C hidden: the other casting is outside the area, so nothing is solved
     with pytest.raises(MarkersInvalid, match=r"C not found|outside solver.work_area") as err:
@@ -180,9 +180,9 @@ def test_an_upside_down_symmetric_casting_is_solved_as_the_half_turn() -> None:
     upside_down = casting(0, 0, 0) @ Transform.from_rpy(0, 0, 0, 180.0, 0, 0)  # about x
     sol = solve_cycle(window(rng, [upside_down.apply(model)]), cfg.recipes[7], cal, cfg)
     as_solved = upside_down @ Transform.from_rpy(0, 0, 0, 0, 180.0, 0)  # A and B swapped
-    dt, dr = sol.T_C_V.distance_to(as_solved)
+    dt, dr = sol.casting.pose.distance_to(as_solved)
     assert dt < 1.0 and dr < 0.3
-    assert sol.T_C_V.distance_to(upside_down)[1] > 179.0
+    assert sol.casting.pose.distance_to(upside_down)[1] > 179.0
 
 
 @pytest.mark.parametrize("markers", [SCALENE, OFF_PLANE])
@@ -236,8 +236,9 @@ def test_a_ghost_in_every_frame_refuses_the_window_and_in_a_few_is_dropped() -> 
     for k in (2, 7):
         frames[k] = np.vstack([frames[k], ghost])
     sol = solve_cycle(frames, cfg.recipes[7], cal, cfg)
-    assert [r.frame for r in sol.rejected] == [2, 7] and "ghost" in sol.rejected[0].reason
-    assert sol.T_C_V.distance_to(pose)[0] < 1.0
+    rejected = sol.casting.rejected
+    assert [r.frame for r in rejected] == [2, 7] and "ghost" in rejected[0].reason
+    assert sol.casting.pose.distance_to(pose)[0] < 1.0
 
 
 # --- 4. the residual bound from the chi-square distribution ---------------------------------
@@ -271,7 +272,7 @@ def test_the_solution_records_used_and_rejected_frames_as_data() -> None:
     model = cfg.recipes[7].markers.points()
     frames = window(rng, [casting(0, 0, 0).apply(model)])
     frames[4] = frames[4][:1]
-    d = json.loads(json.dumps(solve_cycle(frames, cfg.recipes[7], cal, cfg).to_dict()))
+    d = json.loads(json.dumps(solve_cycle(frames, cfg.recipes[7], cal, cfg).to_dict()))["casting"]
     assert d["used_frames"] == [0, 1, 2, 3, 5, 6, 7, 8, 9] and d["frames_used"] == 9
     assert d["rejected"][0]["frame"] == 4 and "points" in d["rejected"][0]["reason"]
 
@@ -317,7 +318,7 @@ def test_an_accepted_solution_is_always_the_target(
     except CellFault as fault:
         assert fault.code in (FaultCode.MARKERS_INVALID, FaultCode.OUT_OF_LIMITS)
         return
-    dt, dr = sol.T_C_V.distance_to(target)
+    dt, dr = sol.casting.pose.distance_to(target)
     assert dt < 2.0 and dr < 0.5, (dt, dr)
 
 

@@ -151,6 +151,12 @@ class CycleRecord:
         return self.solution["solution"] if self.solution is not None else {}
 
     @property
+    def casting(self) -> dict[str, Any]:
+        """The casting measured, as recorded (Measurement.to_dict(): its pose T_C_V and the
+        fit); {} without a solution."""
+        return self.solution["solution"]["casting"] if self.solution is not None else {}
+
+    @property
     def result(self) -> str:
         if self.summary is not None:
             return self.summary["result"]

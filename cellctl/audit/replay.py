@@ -167,13 +167,13 @@ def audit_row(cycle: CycleRecord, check: Check) -> AuditRow:
         calibration = (result["calibration"] if result else None) or {}
         rms, frames = calibration.get("rms_mm"), cycle.calibration_frames
     else:
-        rms = cycle.solved.get("rms_mm")
+        rms = cycle.casting.get("rms_mm")
         frames = cycle.measure
     move = cycle.move()
     summary: Mapping[str, Any] | None = cycle.summary  # later formats add fields to it
     phases = (summary.get("phases") if summary else None) or {}
     loop = (summary.get("closed_loop") if summary else None) or {}  # a cell with tool markers
-    residuals = [r for r in map(_number, (cycle.solved.get("residuals_mm") or {}).values())
+    residuals = [r for r in map(_number, (cycle.casting.get("residuals_mm") or {}).values())
                  if r is not None]
     return AuditRow(
         cycle_id=cycle.cycle_id,

@@ -347,16 +347,16 @@ class _Fast:
 def _fast_inputs(index: int, job: _Job) -> _Fast | None:
     """What the batch path needs, or None when the record does not allow it."""
     cycle, recipe = job.cycle, job.recipe
-    solution = cycle.solved
-    if recipe is None or not isinstance(job.calibration, Calibration) or not solution:
+    casting = cycle.casting
+    if recipe is None or not isinstance(job.calibration, Calibration) or not casting:
         return None
     try:
-        labels = tuple(solution["labels"])
-        target = np.array([solution["mean_markers"][label] for label in labels], dtype=float)
+        labels = tuple(casting["labels"])
+        target = np.array([casting["mean_markers"][label] for label in labels], dtype=float)
         frames = cycle.measure
         # older recordings have no used_frames (KeyError): the full re-solve decides them
-        used = [frames[k] for k in solution["used_frames"] if 0 <= k < len(frames)]
-        if labels != recipe.markers.labels or len(used) != solution["frames_used"] or not used:
+        used = [frames[k] for k in casting["used_frames"] if 0 <= k < len(frames)]
+        if labels != recipe.markers.labels or len(used) != casting["frames_used"] or not used:
             return None
         try:
             points = np.array(used)  # (F, N, 3) when every frame has N points

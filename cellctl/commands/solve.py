@@ -87,20 +87,21 @@ def _fmt(values: tuple[float, ...]) -> str:
 
 
 def _report(cfg: CellConfig, valve: int, sol: CycleSolution, limits: str) -> list[str]:
-    recipe = cfg.recipes[valve]
+    recipe, casting = cfg.recipes[valve], sol.casting
     lines = [
-        f"valve {valve} {recipe.name}: {sol.frames_used} of {sol.frames_total} frames used",
+        f"valve {valve} {recipe.name}: {casting.frames_used} of {casting.frames_total} frames "
+        "used",
         f"motion TRANS({_fmt(tuple(sol.oat))})",
         f"motion RPY x, y, z, roll, pitch, yaw = ({_fmt(tuple(sol.rpy))})",
-        f"labels {' '.join(sol.labels)}",
+        f"labels {' '.join(casting.labels)}",
     ]
-    for label in sol.labels:
+    for label in casting.labels:
         lines.append(
-            f"  {label}: ({_fmt(sol.mean_markers[label])}) mm in {{C}}, "
-            f"residual {sol.residuals_mm[label]:.3f} mm"
+            f"  {label}: ({_fmt(casting.mean_markers[label])}) mm in {{C}}, "
+            f"residual {casting.residuals_mm[label]:.3f} mm"
         )
-    lines.append(f"rms residual {sol.rms_mm:.3f} mm")
-    lines += [f"rejected {r}" for r in sol.rejected]
+    lines.append(f"rms residual {casting.rms_mm:.3f} mm")
+    lines += [f"rejected {r}" for r in casting.rejected]
     lines += ["markers: OK", f"limits: {limits}"]
     return lines
 

@@ -17,7 +17,7 @@ from cellctl.record import schemas
 #: message paths the panels plot, by topic (the topic is the part before the first '.')
 STATE = f"{schemas.TRANSITION}.dest"
 FAULT_NAME = f"{schemas.FAULT}.name"
-RESIDUAL_MM = f"{schemas.SOLUTION}.solution.rms_mm"
+RESIDUAL_MM = f"{schemas.SOLUTION}.solution.casting.rms_mm"
 #: the closed loop (issue 12): the achieved error in the cycle summary, each drift look
 ACHIEVED_ERROR_MM = f"{schemas.CYCLE}.closed_loop.achieved_mm"
 DRIFT_MM = f"{schemas.DRIFT}.check.translation_mm"

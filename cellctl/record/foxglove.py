@@ -192,7 +192,7 @@ def solution_frames(payload: Mapping[str, Any]) -> list[tuple[str, str, Transfor
     """The frames a recorded solution places: home, valve, tool and plate targets."""
     frames = calibration_frames(payload.get("calibration"))
     solution = payload.get("solution") or {}
-    t_c_v = _transform(solution.get("T_C_V"))
+    t_c_v = _transform((solution.get("casting") or {}).get("pose"))
     if t_c_v is not None:
         frames.append((CAMERA, VALVE, t_c_v))
         t_v_p = plate_target_in_valve(payload.get("recipe") or {})

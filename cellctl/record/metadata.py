@@ -31,6 +31,10 @@ FORMAT_VERSIONS: dict[int, str] = {
        "solutions with used_frames and rejected frames as {frame, reason}, PING/PONG as "
        "/robot/link summaries, the hash chain (the summary's chain field, chain metadata), "
        "the closed loop's /closed_loop/* topics and the summary's closed_loop field",
+    3: "format_version 3: a solution holds the casting's measurement once, as `casting` "
+       "(its pose T_C_V and the fit: labels, residuals, rms, frames used and rejected), "
+       "beside the motion, oat and rpy, where versions 1 and 2 repeated the fit's fields "
+       "at its top level",
 }
 #: the version this cellctl writes
 FORMAT_VERSION = max(FORMAT_VERSIONS)

@@ -76,7 +76,9 @@ class MocapFrame(TypedDict):
 class Solution(TypedDict):
     """/solver/solution: the solve of a cycle with everything it used. `recipe` is
     Recipe.model_dump(mode="json"), `solution` CycleSolution.to_dict(), `calibration`
-    Calibration.to_dict(): each owned (and validated when read) by its own module."""
+    Calibration.to_dict(): each owned (and validated when read) by its own module. The
+    decode checks the JSON type of each field of `solution` and of its `casting` (the
+    casting's Measurement.to_dict(), held once), which the audit reads."""
 
     cycle_id: str | None
     valve_code: int
@@ -307,8 +309,9 @@ Rule = tuple[type, ...] | frozenset[str]
 Spec = tuple[tuple[str, Rule], ...]
 
 
-def _check(d: Mapping[str, Any], spec: Spec) -> None:
-    """Every field of `spec` in `d` as its rule says; ValueError naming the first that is not.
+def _check(d: Mapping[str, Any], spec: Spec, where: str = "") -> None:
+    """Every field of `spec` in `d` as its rule says; ValueError naming the first that is not
+    (`where`: the path of `d` in the message, "solution." for a nested object).
 
     One call per message, on every message a replay reads: kept to a loop of lookups."""
     get = d.get
@@ -317,9 +320,9 @@ def _check(d: Mapping[str, Any], spec: Spec) -> None:
         if type(value) in rule or (type(value) is str and value in rule):
             continue
         if type(rule) is frozenset:
-            raise ValueError(f"field {key!r} is {_found(value)}, not one of "
+            raise ValueError(f"field {where + key!r} is {_found(value)}, not one of "
                              f"{', '.join(sorted(rule))}")
-        raise ValueError(f"field {key!r} is {_found(value)}, not "
+        raise ValueError(f"field {where + key!r} is {_found(value)}, not "
                          + " or ".join(_names(rule)))  # type: ignore[arg-type]
 
 
@@ -371,8 +374,23 @@ _SOLUTION: Spec = (("cycle_id", _ID), ("valve_code", (int,)), ("recipe", (dict,)
                    ("solution", (dict,)), ("calibration", (dict,)))
 
 
+#: CycleSolution.to_dict(); `pose` is T_C_V, a 4x4 list like motion (T_R0R*)
+_CYCLE_SOLUTION: Spec = (("casting", (dict,)), ("motion", (list,)), ("oat", (dict,)),
+                         ("rpy", (dict,)))
+#: Measurement.to_dict(); rms_mm null: a non-finite fit written as JSON; used_frames is
+#: missing from a version-1 solution whose rejected frames were not the old text
+_MEASUREMENT: Spec = (("pose", (list,)), ("labels", (list,)), ("residuals_mm", (dict,)),
+                      ("rms_mm", (int, float, type(None))), ("frames_used", (int,)),
+                      ("used_frames", (list, _Absent)), ("frames_total", (int,)),
+                      ("mean_markers", (dict,)), ("rejected", (list,)))
+
+
 def _solution(d: dict[str, Any]) -> Solution:
     _check(d, _SOLUTION)
+    solution = d["solution"]
+    _check(solution, _CYCLE_SOLUTION, "solution.")
+    _pose(solution["oat"], "solution.oat")
+    _check(solution["casting"], _MEASUREMENT, "solution.casting.")
     return d  # type: ignore[return-value]
 
 
@@ -494,7 +512,7 @@ Upgrade = Callable[[dict[str, Any]], dict[str, Any]]
 def _solution_from_v1(d: dict[str, Any]) -> dict[str, Any]:
     """A version-1 solution written before issue 10 gives its rejected frames as text
     ("frame 3: reason") and no `used_frames`: every frame not rejected was used. Anything
-    else is left as it is (later version-1 files have today's shape already)."""
+    else is left as it is (later version-1 files have the version-2 shape already)."""
     solution = d.get("solution")
     if type(solution) is not dict or "used_frames" in solution:
         return d
@@ -514,11 +532,33 @@ def _solution_from_v1(d: dict[str, Any]) -> dict[str, Any]:
     return d
 
 
+#: what CycleSolution.to_dict() wrote at its top level up to version 2 beside T_C_V: the
+#: casting's Measurement, which version 3 holds once, as `casting`
+_MEASUREMENT_FIELDS = ("labels", "residuals_mm", "rms_mm", "frames_used", "used_frames",
+                       "frames_total", "mean_markers", "rejected")
+
+
+def _solution_from_v2(d: dict[str, Any]) -> dict[str, Any]:
+    """A solution up to version 2 repeats the casting's measurement at its top level (T_C_V
+    and the fit's fields beside the motion): version 3 holds it once, as `casting` (T_C_V
+    as its `pose`). A solution that has a `casting` already is left as it is."""
+    solution = d.get("solution")
+    if type(solution) is not dict or "casting" in solution:
+        return d
+    casting = {"pose": solution.pop("T_C_V")} if "T_C_V" in solution else {}
+    for key in _MEASUREMENT_FIELDS:
+        if key in solution:
+            casting[key] = solution.pop(key)
+    solution["casting"] = casting
+    return d
+
+
 #: per format version, by topic, the step that brings a message of that version to the
 #: next version's shape (run before the check); a version whose shapes did not change
 #: needs no entry
 _UPGRADES: dict[int, dict[str, Upgrade]] = {
     1: {schemas.SOLUTION: _solution_from_v1},
+    2: {schemas.SOLUTION: _solution_from_v2},
 }
 
 

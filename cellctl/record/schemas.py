@@ -192,6 +192,32 @@ LOG_SCHEMA: Json = _obj(
 
 _OAT = _obj({k: _NUMBER for k in "xyzoat"}, required=tuple("xyzoat"), title="Oat")
 _MARKER = {"type": "array", "items": _NULLABLE_NUMBER, "minItems": 3, "maxItems": 3}
+_MATRIX = _array({"type": "array", "items": _NUMBER, "minItems": 4, "maxItems": 4})
+#: solver.Measurement.to_dict(): a body measured over a window, its pose and the fit
+_MEASUREMENT = _obj(
+    {
+        "pose": {**_MATRIX, "description": "the body's pose in {C}, 4x4 (T_C_V: the casting)"},
+        "labels": _array(_STRING),
+        "residuals_mm": {"type": "object", "additionalProperties": _NULLABLE_NUMBER},
+        "rms_mm": _NULLABLE_NUMBER,
+        "frames_used": _INT,
+        "used_frames": _array(_INT),
+        "frames_total": _INT,
+        "mean_markers": {"type": "object", "additionalProperties": _MARKER},
+        "rejected": _array(_obj({"frame": _INT, "reason": _STRING}, required=("frame", "reason"))),
+    },
+    required=("pose", "labels", "residuals_mm", "rms_mm", "frames_used", "frames_total",
+              "mean_markers", "rejected"),
+    title="Measurement")
+#: solver.CycleSolution.to_dict() (recording format 3 on: the casting held once)
+_CYCLE_SOLUTION = _obj(
+    {
+        "casting": _MEASUREMENT,
+        "motion": {**_MATRIX, "description": "T_R0R*, 4x4: the robot executes HOME + TRANS(oat)"},
+        "oat": _OAT,
+        "rpy": _obj({k: _NUMBER for k in ("x", "y", "z", "roll", "pitch", "yaw")}, title="Rpy"),
+    },
+    required=("casting", "motion", "oat", "rpy"), title="CycleSolution")
 
 TOPICS: tuple[Topic, ...] = (
     Topic(TRANSITION, "cellctl.Transition", _obj(
@@ -214,7 +240,7 @@ TOPICS: tuple[Topic, ...] = (
             "cycle_id": _CYCLE_ID,
             "valve_code": _INT,
             "recipe": {"type": "object"},
-            "solution": {"type": "object"},
+            "solution": _CYCLE_SOLUTION,
             "calibration": {"type": "object"},
         },
         required=("cycle_id", "valve_code", "recipe", "solution", "calibration"))),

@@ -203,7 +203,8 @@ class Activities:
         self.journal.solution(valve_code, recipe_dict, solution.to_dict(), calibration_dict,
                               taken=True)
         log.info("solved", oat=[round(v, 3) for v in solution.oat],
-                 rms_mm=round(solution.rms_mm, 4), frames_used=solution.frames_used)
+                 rms_mm=round(solution.casting.rms_mm, 4),
+                 frames_used=solution.casting.frames_used)
         self._casting = CastingSeen.of(solution)
         return states.Measured(solution.oat)
 

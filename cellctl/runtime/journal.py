@@ -280,7 +280,7 @@ class CycleJournal:
             self._count_unrecorded(summary)
             self.recorder.cycle_summary(summary)
             self.metrics.cycle_ended(result, residual_mm=None if cycle.solution is None
-                                     else cycle.solution["rms_mm"],
+                                     else cycle.solution["casting"]["rms_mm"],
                                      error_mm=(cycle.closed_loop or {}).get("achieved_mm"))
         elif not self._result_recorded:  # cut short (a fault, a shutdown): its end, its kind
             cut = self._run_fault
