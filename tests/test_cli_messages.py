@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pytest
 import structlog
+from mcap.reader import make_reader
 from test_replay import config, recording  # noqa: F401  (the module's recording fixture)
 
 from cellctl.audit.replay import ReplayResult, totals
@@ -31,7 +32,12 @@ def test_a_flipped_byte_inside_a_chunk_is_named_and_recover_counts_the_lost_mess
         recording: Path, tmp_path: Path,  # noqa: F811
         capsys: pytest.CaptureFixture[str]) -> None:
     data = bytearray(recording.read_bytes())
-    data[len(data) // 3] ^= 0xFF  # inside the chunks, before the summary
+    with open(recording, "rb") as stream:  # the chunk reaching past a third of the file
+        summary = make_reader(stream).get_summary()
+    assert summary is not None
+    chunk = next(c for c in summary.chunk_indexes
+                 if c.chunk_start_offset + c.chunk_length > len(data) // 3)
+    data[chunk.chunk_start_offset + chunk.chunk_length - 20] ^= 0xFF  # in its records
     damaged = tmp_path / "damaged.mcap"
     damaged.write_bytes(data)
     assert main(["info", "--scan", str(damaged)]) == 1
