@@ -374,7 +374,7 @@ _SOLUTION: Spec = (("cycle_id", _ID), ("valve_code", (int,)), ("recipe", (dict,)
                    ("solution", (dict,)), ("calibration", (dict,)))
 
 
-#: CycleSolution.to_dict(); `pose` is T_C_V, a 4x4 list like motion (T_R0R*)
+#: CycleSolution.to_dict(): the casting once, the motion (T_R0R*) as a 4x4 list, oat, rpy
 _CYCLE_SOLUTION: Spec = (("casting", (dict,)), ("motion", (list,)), ("oat", (dict,)),
                          ("rpy", (dict,)))
 #: Measurement.to_dict(); rms_mm null: a non-finite fit written as JSON; used_frames is
