@@ -3,6 +3,8 @@
 Records what the runtime records for a calibration and for production cycles
 (ok, markers invalid, out of limits, e-stop while moving), so the tests, the
 bench and anyone trying Foxglove or `cellctl replay` get a faithful file.
+`SyntheticCell.restart` is the same cell after the service restarted (a second run
+into the log dir: ids and calibration go on, as the runtime's do).
 `python tests/synthetic.py DIR [CYCLES]` writes one. A test fixture, not part of
 the package: the tests import it as `synthetic` (pytest puts tests/ on the path),
 bench/record.py puts tests/ on the path itself.
@@ -14,6 +16,7 @@ import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Literal
 
@@ -47,6 +50,19 @@ class SyntheticCell:
     calibrations: int = 0
     frame: int = 0
     seq: int = 0
+    #: put before every id: cells that do not go on from one another (two runs of
+    #: `python tests/synthetic.py DIR`) then never repeat an id, as the runtime's ids
+    #: (the start's UTC second and a number kept across restarts) never do
+    run: str = ""
+
+    def restart(self, recorder: Recorder) -> SyntheticCell:
+        """This cell after a restart of the service, recording into `recorder` (a new
+        Recorder on the same log dir: its chain goes on from the last file's): the ids go on
+        from this run's and the calibration stays in force, as the runtime's do (its id
+        sequence and calibration are kept in the state dir)."""
+        return SyntheticCell(recorder, self.config, self.rng, self.scene, self.calibration,
+                             self.drain_every, self.cycles, self.calibrations, self.frame,
+                             self.seq, self.run)
 
     def _frames(self, cycle_id: str, window: Literal["calibration", "measure"],
                 n: int) -> list[np.ndarray]:
@@ -72,7 +88,7 @@ class SyntheticCell:
 
     def calibrate(self, frames: int = 100) -> Calibration:
         """A calibration cycle with the T-rod visible."""
-        cycle_id = f"cal-{self.calibrations}"
+        cycle_id = f"{self.run}cal-{self.calibrations}"
         self.calibrations += 1
         self.scene.rod_visible, self.scene.valve_visible = True, False
         rec = self.recorder
@@ -104,7 +120,7 @@ class SyntheticCell:
         assert self.calibration is not None, "calibrate first"
         recipe = self.config.recipes[valve_code]
         self.cycles += 1
-        cycle_id = f"c{self.cycles:06d}"
+        cycle_id = f"{self.run}c{self.cycles:06d}"
         rec = self.recorder
         started = time.time()
         self.place(recipe, outcome)
@@ -175,7 +191,8 @@ def main(argv: list[str]) -> int:
     codes = sorted(config.recipes)
     with Recorder(Path(argv[0]), RunMetadata.for_run(config.config_text, config.recipes_json())
                   ) as recorder:
-        cell = SyntheticCell(recorder, config)
+        # a second run into the same DIR is another cell's: its ids must not repeat these
+        cell = SyntheticCell(recorder, config, run=f"{datetime.now(UTC):%Y%m%dT%H%M%S.%f}-")
         cell.calibrate()
         for i in range(int(argv[1]) if len(argv) > 1 else 50):
             cell.cycle(codes[i % len(codes)], outcomes[i % len(outcomes)])

@@ -51,7 +51,9 @@ def split_run(tmp_path_factory: pytest.TempPathFactory, config: CellConfig) -> P
 
 @pytest.fixture(scope="module")
 def two_runs(tmp_path_factory: pytest.TempPathFactory, config: CellConfig) -> Path:
-    """Two runs in one directory: the second one's cycle ids are the first one's again."""
+    """Two runs in one directory whose second one's cycle ids are the first one's again (two
+    cells that do not go on from one another: the runtime never repeats an id; a restart is
+    SyntheticCell.restart, tests/test_audit_restart.py)."""
     log_dir = tmp_path_factory.mktemp("runs")
     for _ in range(2):
         with Recorder(log_dir, _metadata(config)) as recorder:
