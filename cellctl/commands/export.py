@@ -10,42 +10,25 @@ could not be written), 2 on bad arguments.
 from __future__ import annotations
 
 import argparse
-import importlib.util
-import sys
-from collections.abc import Callable
-from pathlib import Path
 
 from cellctl.audit.export import SUFFIXES, export
 from cellctl.audit.replay import totals
-from cellctl.commands.replay import add_selection, audit, output_problem, recordings
+from cellctl.commands.selection import add_out, add_selection, audit, checked_inputs
+
+#: what a Parquet export needs, and what to say when it is not installed
+_PARQUET = ("pyarrow", "--out: Parquet needs pyarrow, which is not installed: "
+            "pip install 'cellctl[export]' (or write a .csv)")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_selection(parser)
-    parser.add_argument("--out", type=out_file(SUFFIXES), required=True, metavar="FILE",
-                        help="the table to write: .parquet or .csv")
-
-
-def out_file(suffixes: tuple[str, ...]) -> Callable[[str], Path]:
-    """An argparse type: a path with one of `suffixes` (else a usage error, exit 2)."""
-    def parse(text: str) -> Path:
-        if Path(text).suffix.lower() not in suffixes:
-            raise argparse.ArgumentTypeError(f"{text!r}: name a {' or '.join(suffixes)} file")
-        return Path(text)
-    parse.__name__ = "file"
-    return parse
+    add_out(parser, SUFFIXES, "the table to write: .parquet or .csv")
 
 
 def run(args: argparse.Namespace) -> int:
-    problem = output_problem("--out", args.out)
-    if problem is None and args.out.suffix.lower() == ".parquet" and (
-            importlib.util.find_spec("pyarrow") is None):
-        problem = ("--out: Parquet needs pyarrow, which is not installed: "
-                   "pip install 'cellctl[export]' (or write a .csv)")
-    paths, problems = recordings(args.paths)
-    for text in [problem] if problem else problems:
-        print(f"cellctl export: {text}", file=sys.stderr)
-    if problem or problems:
+    paths = checked_inputs("export", args,
+                           _PARQUET if args.out.suffix.lower() == ".parquet" else None)
+    if paths is None:
         return 1
     result = audit(args, paths)
     rows = export(result, args.out)

@@ -14,29 +14,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
-import time
-from datetime import datetime
 from pathlib import Path
-from typing import TYPE_CHECKING
 
-from cellctl.argtypes import positive_int
-from cellctl.audit.replay import (
-    Filters,
-    ReplayResult,
-    expand_paths,
-    replay,
-    table,
-    to_csv,
-    to_json,
-    totals,
-)
-from cellctl.commands import recording_problem
+from cellctl.audit.replay import table, to_csv, to_json, totals
+from cellctl.commands.selection import add_selection, audit, output_problem, recordings
 from cellctl.record.trail import load_public_key
-
-if TYPE_CHECKING:
-    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -57,70 +40,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "('-': stdout, instead of the table)")
 
 
-def default_jobs() -> int:
-    """The CPUs this process may use less one (the controller's), at least 1."""
-    return max(1, len(os.sched_getaffinity(0)) - 1)
-
-
-def add_selection(parser: argparse.ArgumentParser) -> None:
-    """The recordings, the filters and --jobs: what replay, report and export share."""
-    parser.add_argument("paths", nargs="+", type=Path, metavar="FILE|DIR",
-                        help="recordings, or directories of them")
-    parser.add_argument("--jobs", type=positive_int, default=default_jobs(), metavar="N",
-                        help="verify files in N processes at a lower priority (default: the "
-                             "CPU count less one, at least 1: %(default)s here)")
-    parser.add_argument("--since", type=_when, metavar="TIME",
-                        help="only cycles started at or after TIME (ISO 8601; local if no zone)")
-    parser.add_argument("--until", type=_when, metavar="TIME",
-                        help="only cycles started before TIME")
-    parser.add_argument("--valve", type=int, metavar="CODE", help="only this valve code")
-
-
-def _when(text: str) -> float:
-    try:
-        return datetime.fromisoformat(text).timestamp()
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"{text!r} is not an ISO 8601 time (e.g. 2025-03-01 or 2025-03-01T14:30)") from None
-
-
-class _Progress:
-    """A one-line progress indication on stderr, on a terminal only, at most 4 times a second."""
-
-    def __init__(self) -> None:
-        self.shown = 0.0
-
-    def __call__(self, index: int, files: int, cycles: int) -> None:
-        now = time.monotonic()
-        if now - self.shown >= 0.25:
-            self.shown = now
-            print(f"\rreplay: file {index + 1}/{files}, {cycles} cycles", end="",
-                  file=sys.stderr, flush=True)
-
-    def done(self) -> None:
-        if self.shown:
-            print("\r\033[K", end="", file=sys.stderr, flush=True)
-
-
 def _write(target: Path, text: str) -> None:
     if str(target) == "-":
         sys.stdout.write(text if text.endswith("\n") else text + "\n")
     else:
         target.write_text(text, encoding="utf-8")
-
-
-def output_problem(option: str, target: Path | None) -> str | None:
-    """Why `--json`/`--csv` cannot be written, found before the audit runs (or None)."""
-    if target is None or str(target) == "-":
-        return None
-    if target.is_dir():
-        return f"{option} {target}: is a directory: give a file name"
-    parent = target.parent if str(target.parent) else Path(".")
-    if not parent.is_dir():
-        return f"{option} {target}: the directory {parent} does not exist"
-    if not os.access(parent, os.W_OK) or (target.exists() and not os.access(target, os.W_OK)):
-        return f"{option} {target}: cannot write there (permission denied)"
-    return None
 
 
 def _error(args: argparse.Namespace, problems: list[str]) -> int:
@@ -129,38 +53,6 @@ def _error(args: argparse.Namespace, problems: list[str]) -> int:
     if str(args.json) == "-":
         print(json.dumps({"error": problems[0], "problems": problems}))
     return 1
-
-
-def recordings(named: list[Path]) -> tuple[list[Path], list[str]]:
-    """The recordings the command line names (directories expanded), or what is wrong.
-
-    An empty or non-MCAP file among others is replayed with them (the audit names it, and
-    fails, and every other file is still replayed); alone it is a bad argument."""
-    missing = [p for p in (recording_problem(p) for p in named
-                           if not p.is_dir() and not p.is_file()) if p]
-    if missing:
-        return [], missing
-    files = [recording_problem(p) for p in named if p.is_file()]
-    if files and all(files) and not any(p.is_dir() for p in named):
-        return [], [p for p in files if p]
-    paths = expand_paths(named)
-    if not paths:
-        return [], [f"no recordings (*.mcap) found in {', '.join(str(p) for p in named)}"]
-    return paths, []
-
-
-def audit(args: argparse.Namespace, paths: list[Path],
-          public_key: Ed25519PublicKey | None = None) -> ReplayResult:
-    """The replay the command line asks for (add_selection's options), with progress."""
-    progress = _Progress() if sys.stderr.isatty() else None
-    filters = Filters(since=args.since, until=args.until, valve=args.valve,
-                      faults_only=getattr(args, "faults_only", False))
-    result = replay(paths, filters, full=getattr(args, "full", False), progress=progress,
-                    jobs=args.jobs, accept_recovered=getattr(args, "accept_recovered", False),
-                    public_key=public_key)
-    if progress is not None:
-        progress.done()
-    return result
 
 
 def run(args: argparse.Namespace) -> int:

@@ -11,18 +11,18 @@ written and it is not (or when it could not be written), 2 on bad arguments.
 from __future__ import annotations
 
 import argparse
-import importlib.util
-import sys
 
 from cellctl.audit.replay import totals
-from cellctl.commands.export import out_file
-from cellctl.commands.replay import add_selection, audit, output_problem, recordings
+from cellctl.commands.selection import add_out, add_selection, audit, checked_inputs
+
+#: what the report needs, and what to say when it is not installed
+_MATPLOTLIB = ("matplotlib", "the report needs matplotlib, which is not installed: "
+               "pip install 'cellctl[report]'")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_selection(parser)
-    parser.add_argument("--out", type=out_file((".html", ".htm")), required=True,
-                        metavar="FILE", help="the page to write (.html)")
+    add_out(parser, (".html", ".htm"), "the page to write (.html)")
     parser.add_argument("--title", default="cellctl audit report", help="the page's title")
 
 
@@ -35,14 +35,8 @@ def _selection(args: argparse.Namespace) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    problem = output_problem("--out", args.out)
-    if problem is None and importlib.util.find_spec("matplotlib") is None:
-        problem = ("the report needs matplotlib, which is not installed: "
-                   "pip install 'cellctl[report]'")
-    paths, problems = recordings(args.paths)
-    for text in [problem] if problem else problems:
-        print(f"cellctl report: {text}", file=sys.stderr)
-    if problem or problems:
+    paths = checked_inputs("report", args, _MATPLOTLIB)
+    if paths is None:
         return 1
     import matplotlib
 
