@@ -228,6 +228,107 @@ def test_info_fails_on_altered_run_metadata(tmp_path: Path, config: CellConfig,
     assert not replay([recorder.path]).ok
 
 
+# -- a file and its recovered copy read together ------------------------------------------------
+
+
+def _with_copy(original: Path, log_dir: Path) -> tuple[Path, Path]:
+    """`original` in `log_dir` beside the copy `cellctl recover` makes of it."""
+    log_dir.mkdir()
+    moved = log_dir / original.name
+    moved.write_bytes(original.read_bytes())
+    copy = log_dir / f"{original.stem}.recovered.mcap"
+    assert main(["recover", str(moved), str(copy)]) == 0
+    return moved, copy
+
+
+def _summary_damaged(path: Path, target: Path) -> Path:
+    """`path` with a byte of its summary section changed: damaged, every message readable."""
+    data = bytearray(path.read_bytes())
+    summary_start = struct.unpack_from("<Q", data, len(data) - 8 - 20)[0]
+    data[summary_start + 20] ^= 0x01
+    target.write_bytes(data)
+    return target
+
+
+def test_a_file_and_its_recovered_copy_are_the_same_cycles_not_a_fork(
+        small_chunks: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    damaged = _summary_damaged(small_chunks, tmp_path / small_chunks.name)
+    original, copy = _with_copy(damaged, tmp_path / "logs")
+    alone = replay([copy])
+    capsys.readouterr()
+    result = replay([original, copy])
+    assert not any("fork" in p for p in result.chain.problems) and result.chain.ok
+    # counted once: the copy's cycles, each marked, and none of them again from the original
+    assert [r.cycle_id for r in result.rows] == [r.cycle_id for r in alone.rows]
+    assert all(r.recovered and r.file == copy.name for r in result.rows)
+    assert not result.problems and not any("more than one cycle" in n for n in result.notes)
+    assert result.chain.copied == {original.name: copy.name}
+    assert result.chain.links == alone.chain.links
+    assert "the same" in result.chain.files[original.name]
+    assert any(f.path == original and f.damaged for f in result.files)
+    # the original's damage is the copy's: it fails, and passes only accepted knowingly
+    assert not result.ok and replay([original, copy], accept_recovered=True).ok
+    assert main(["replay", str(tmp_path / "logs")]) == 1
+    out = capsys.readouterr().out
+    assert f"its recovered copy {copy.name} is read in its place" in out
+    assert f"the same {alone.chain.links} links as its recovered copy {copy.name}" in out
+    assert "RECOVERED:" in out and "AUDIT FAILED" in out and "fork" not in out
+    assert main(["replay", str(tmp_path / "logs"), "--accept-recovered"]) == 0
+    assert "AUDIT OK (recovered copies accepted)" in capsys.readouterr().out
+    one = main(["replay", str(tmp_path / "logs"), "--jobs", "1", "--json", "-"])
+    json_one = capsys.readouterr().out
+    assert main(["replay", str(tmp_path / "logs"), "--jobs", "2", "--json", "-"]) == one
+    assert capsys.readouterr().out == json_one
+    assert json.loads(json_one)["chain"]["copied"] == {original.name: copy.name}
+
+
+def test_a_damaged_file_and_its_copy_count_the_lost_cycle_once_and_fail(
+        small_chunks: Path, tmp_path: Path) -> None:
+    original, copy = _with_copy(_lose_all_but_the_summary(small_chunks, "c000002"),
+                                tmp_path / "logs")
+    result = replay([original, copy], accept_recovered=True)
+    lost = [r for r in result.rows if r.cycle_id.startswith("c000002")]
+    assert len(lost) == 1 and lost[0].verdict == Verdict.UNVERIFIABLE and lost[0].recovered
+    assert result.chain.copied == {original.name: copy.name}
+    assert not result.ok  # accepting the copy does not make the lost cycle verifiable
+
+
+def test_a_copy_without_its_original_s_links_is_not_the_same_cycles(
+        small_chunks: Path, tmp_path: Path) -> None:
+    cut = tmp_path / "logs" / small_chunks.name
+    cut.parent.mkdir()
+    data = small_chunks.read_bytes()
+    last = max(offset for offset, _, raw in _chunks(data) if b'"result":' in raw)
+    cut.write_bytes(data[:last])  # killed before the last cycle's summary reached the disk
+    copy = tmp_path / "logs" / "copy.mcap"
+    assert main(["recover", str(cut), str(copy)]) == 0
+    cut.write_bytes(data)  # the file of that name holds more links
+    result = replay([cut, copy], accept_recovered=True)
+    assert not result.ok and result.chain.copied == {}
+    assert any("copy.mcap: chain: a recovered copy of" in p and "not in it" in p
+               for p in result.chain.problems)
+
+
+def test_a_recovered_copy_larger_than_a_chunk_is_still_a_recovered_copy(
+        tmp_path: Path, config: CellConfig) -> None:
+    """The copy's damage record is written after its messages: past its first chunks."""
+    metadata = RunMetadata.for_run(config.config_text, config.recipes_json())
+    with Recorder(tmp_path, metadata) as recorder:
+        cell = SyntheticCell(recorder, config)
+        cell.calibrate(frames=30)
+        for i in range(70):
+            cell.cycle(101 + i % 4, frames=100)
+    assert recorder.path is not None
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(recorder.path.read_bytes()[:-3000])
+    copy = tmp_path / "copy.mcap"
+    assert main(["recover", str(cut), str(copy)]) == 0
+    assert len(_chunks(copy.read_bytes())) > 1
+    result = replay([copy])
+    assert str(copy) in result.recovered and len(result.rows) == 71  # and the calibration
+    assert all(r.recovered for r in result.rows) and not result.ok
+
+
 # -- format versions ---------------------------------------------------------------------------
 
 

@@ -6,7 +6,8 @@ in batches (cellctl.audit.verify). The result fails (`ok` False) on any
 mismatch or unverifiable cycle, any damaged file, any file that is not a cellctl
 recording, any recovered copy (unless accepted: it is reported all the same), or any
 unreadable message; a file that merely ends without a footer (a crash) does not fail it
-by itself.
+by itself. A file read together with its recovered copy is the same cycles twice: the
+copy is read in its place, the original only for the chain and its read report.
 """
 
 from __future__ import annotations
@@ -34,7 +35,7 @@ from cellctl.audit.verify import FAILING, Check, Verdict, Verifier
 from cellctl.record import schemas
 from cellctl.record.payloads import FaultInfo
 from cellctl.record.reader import ReadReport, RecordingReader
-from cellctl.record.recover import recovered_from
+from cellctl.record.recover import copy_record, recovered_from
 from cellctl.record.rotation import FILE_SUFFIX, recording_files
 from cellctl.record.schemas import CYCLE, RUN_METADATA
 
@@ -121,7 +122,9 @@ class ReplayResult:
 
     @property
     def ok(self) -> bool:
-        return (not self.problems and self.chain.ok and not any(f.damaged for f in self.files)
+        return (not self.problems and self.chain.ok
+                and not any(f.damaged and f.path.name not in self.chain.copied
+                            for f in self.files)
                 and not any(r.verdict in FAILING for r in self.rows)
                 and (self.accept_recovered or not self.recovered))
 
@@ -216,11 +219,47 @@ def replay(paths: Sequence[Path | str], filters: Filters | None = None, *, full:
     and verifies the files in that many processes, with the same result as one; recovered
     copies fail the result unless `accept_recovered`; judge the hash chain over all of them
     (its heads' signatures with `public_key`, when given)."""
-    files = [Path(p) for p in paths]
+    named = [Path(p) for p in paths]
+    copies = _copies(named)
+    files = _in_place_of_originals(named, copies)
     parts = _in_parallel(files, filters, full, jobs, progress) if jobs > 1 else None
     if parts is None:
         parts = [_read(files, filters, full, progress)]
-    return _result(parts, accept_recovered, public_key)
+    # a file whose recovered copy is read in its place: for the chain and its read report
+    originals = [_read([copy.original], filters, full, None)
+                 for copy in copies.values() if copy.original is not None]
+    return _result(parts, accept_recovered, public_key, copies, originals)
+
+
+@dataclass(frozen=True)
+class _Copy:
+    """A file `cellctl recover` wrote: its damage record, and the file it was copied from
+    when that file is among those read (the copy is then read in its place)."""
+
+    record: str
+    original: Path | None
+
+
+def _copies(paths: Sequence[Path]) -> dict[Path, _Copy]:
+    """The recovered copies among `paths` (their header says so), with their originals."""
+    found: dict[Path, _Copy] = {}
+    for path in paths:
+        record = copy_record(path)
+        if record is None:
+            continue
+        name = Path(record.get("source", "")).name
+        same = [p for p in paths if p.name == name and p != path and p not in found]
+        original = next((p for p in same if p.parent == path.parent), same[0] if same else None)
+        found[path] = _Copy(recovered_from(record), original)
+    return found
+
+
+def _in_place_of_originals(paths: Sequence[Path], copies: Mapping[Path, _Copy]) -> list[Path]:
+    """`paths` with each copy whose original is read put in its original's place (where a
+    cycle going on from the file before, or into the next, is read), the original left out."""
+    instead = {c.original: path for path, c in copies.items() if c.original is not None}
+    return [instead.get(p, p) for p in paths
+            if p in instead or not (p in copies and copies[p].original is not None)]
 
 
 @dataclass
@@ -315,8 +354,18 @@ def _read(paths: Sequence[Path], filters: Filters | None, full: bool,
 
 
 def _result(parts: Sequence[_Part], accept_recovered: bool = False,
-            public_key: Ed25519PublicKey | None = None) -> ReplayResult:
+            public_key: Ed25519PublicKey | None = None,
+            copies: Mapping[Path, _Copy] | None = None,
+            originals: Sequence[_Part] = ()) -> ReplayResult:
+    """The parts put together; `originals`: the files whose recovered copy (in `copies`) was
+    read in their place: their chain and read report count, their cycles do not (the copy's
+    are the same ones)."""
+    copies = copies or {}
     rows = [r for part in parts for r in part.rows]
+    for path, copy in copies.items():  # its record is at its end: the rows read before it
+        for row in rows:
+            if row.file == path.name:
+                row.recovered = copy.record
     problems = [p for part in parts for p in part.problems]
     late = sum(part.late for part in parts)
     if late:
@@ -326,12 +375,15 @@ def _result(parts: Sequence[_Part], accept_recovered: bool = False,
              for c in dict.fromkeys(reused)]
     rows.sort(key=lambda r: r.started)
     recovered = {path: text for part in parts for path, text in part.recovered.items()}
-    chain = chain_audit.judge([t for part in parts for t in part.trails], public_key)
-    unchained = {t.path.name for part in parts for t in part.trails if t.previous is None}
+    recovered |= {str(path): copy.record for path, copy in copies.items()}
+    trails = [t for part in (*parts, *originals) for t in part.trails]
+    chain = chain_audit.judge(trails, public_key, {
+        path.name: copy.original.name for path, copy in copies.items() if copy.original})
+    unchained = {t.path.name for t in trails if t.previous is None}
     for row in rows:
         row.chain = chain.cycles.get(row.cycle_id, "none" if row.file in unchained else "ok")
-    return ReplayResult(rows, [f for part in parts for f in part.reports], problems,
-                        notes + chain.notes, recovered, accept_recovered, chain)
+    return ReplayResult(rows, [f for part in (*parts, *originals) for f in part.reports],
+                        problems, notes + chain.notes, recovered, accept_recovered, chain)
 
 
 def _run_record(reader: RecordingReader) -> dict[str, str] | None:
@@ -424,6 +476,9 @@ def totals(result: ReplayResult) -> list[str]:
     for report in result.files:
         if report.damaged or not report.closed:
             lines.append(report.describe())
+        copy = result.chain.copied.get(report.path.name)
+        if copy is not None:  # its damage is the copy's: accepted or failed with it
+            lines.append(f"{report.path}: its recovered copy {copy} is read in its place")
     for path, text in result.recovered.items():
         touched = sum(1 for r in result.rows if r.recovered and r.file == Path(path).name)
         lines.append(f"RECOVERED: {path}: {text}: {touched} cycle{'s' if touched != 1 else ''} "
@@ -451,7 +506,7 @@ def to_json(result: ReplayResult) -> str:
         "accept_recovered": result.accept_recovered,
         "chain": {"ok": result.chain.ok, "links": result.chain.links,
                   "signature": result.chain.signature, "files": result.chain.files,
-                  "problems": result.chain.problems},
+                  "copied": result.chain.copied, "problems": result.chain.problems},
     }, indent=1)
 
 

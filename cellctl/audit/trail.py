@@ -93,6 +93,8 @@ class ChainReport:
     notes: list[str] = field(default_factory=list)
     links: int = 0
     signature: str = "signature not checked (no --public-key)"
+    #: file name -> the name of its recovered copy, read in its place: the same links
+    copied: dict[str, str] = field(default_factory=dict)
 
     @property
     def ok(self) -> bool:
@@ -103,13 +105,18 @@ class ChainReport:
         return f"chain: {state}, {self.links} links in {len(self.files)} files; {self.signature}"
 
 
-def judge(trails: Sequence[FileTrail], public_key: Ed25519PublicKey | None) -> ChainReport:
-    """Order `trails` by the chain and judge links, files and signatures."""
+def judge(trails: Sequence[FileTrail], public_key: Ed25519PublicKey | None,
+          copies: Mapping[str, str] | None = None) -> ChainReport:
+    """Order `trails` by the chain and judge links, files and signatures. `copies`: the
+    recovered copies read (file name -> its original's name, read too): a copy holding
+    every link of its original is the same cycles twice, not a fork; the original is then
+    left to the copy."""
     report = ChainReport()
-    chained = [t for t in trails if t.previous is not None]
-    for t in trails:
+    chained = _without_copied(trails, copies or {}, report)
+    for t in chained:
         if t.previous is None:
             report.files[t.path.name] = "no chain (recorded before the hash chain)"
+    chained = [t for t in chained if t.previous is not None]
     if not chained:
         return report
     if public_key is not None:
@@ -126,6 +133,34 @@ def judge(trails: Sequence[FileTrail], public_key: Ed25519PublicKey | None) -> C
         _judge_file(t, report, public_key, start_ok=_start_ok(t, chained, pruned_ends))
     report.links = sum(len(t.links) for t in chained)
     return report
+
+
+def _without_copied(trails: Sequence[FileTrail], copies: Mapping[str, str],
+                    report: ChainReport) -> list[FileTrail]:
+    """`trails` less each original whose recovered copy holds all its links (noted in
+    `report`); a copy that does not is a problem, and both stay to be judged."""
+    by_name = {t.path.name: t for t in trails}
+    left: list[FileTrail] = []
+    for t in trails:
+        copy = next((by_name[c] for c, o in copies.items() if o == t.path.name and c in by_name),
+                    None)
+        if copy is None:
+            left.append(t)
+            continue
+        missing = {link.hash for link in t.links} - {link.hash for link in copy.links}
+        if copy.previous == t.previous and not missing:
+            report.copied[t.path.name] = copy.path.name
+            report.files[t.path.name] = (
+                f"the same {len(t.links)} links as its recovered copy {copy.path.name}, read "
+                "in its place: the same cycles, counted once")
+            continue
+        why = (f"{len(missing)} of its {len(t.links)} links are not in it" if missing
+               else "it continues from another link")
+        report.problems.append(f"{copy.path.name}: chain: a recovered copy of {t.path.name} "
+                               f"that does not hold the same cycles ({why}): edited, or the "
+                               "copy of another file of that name; replay them apart")
+        left.append(t)
+    return left
 
 
 def _chain_order(chained: Sequence[FileTrail],

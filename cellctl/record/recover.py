@@ -9,14 +9,21 @@ source was and what was lost.
 from __future__ import annotations
 
 import os
+import struct
 from datetime import UTC, datetime
 from pathlib import Path
 
+from mcap.exceptions import McapError
+from mcap.reader import SeekingReader
 from mcap.writer import CompressionType, Writer
 
 from cellctl import __version__
 from cellctl.record import schemas
-from cellctl.record.reader import ReadReport, RecordingReader
+from cellctl.record.reader import MAGIC, ReadReport, RecordingReader
+
+#: the end of the library string in the header of every copy `recover` writes
+_LIBRARY_MARK = " (recover)"
+_HEADER_OPCODE = 0x01
 
 
 class NothingToRecover(ValueError):
@@ -34,7 +41,7 @@ def recover(source: Path, target: Path) -> ReadReport:
         with open(tmp, "wb") as stream:
             writer = Writer(stream, compression=CompressionType.ZSTD, enable_crcs=True,
                             enable_data_crcs=True)
-            writer.start(profile="", library=f"cellctl {__version__} (recover)")
+            writer.start(profile="", library=f"cellctl {__version__}{_LIBRARY_MARK}")
             channels: dict[str, int] = {}
             schema_ids: dict[tuple[str, bytes], int] = {}
             copied = 0
@@ -83,3 +90,40 @@ def recovered_from(metadata: dict[str, str]) -> str:
     lost = [text for text in (metadata.get("end", ""), metadata.get("problems", "")) if text]
     return (f"recovered copy of {metadata.get('source', '?')} ({read} of {size} bytes read"
             + (f"; {'; '.join(lost)}" if lost else "") + ")")
+
+
+def copy_record(path: Path) -> dict[str, str] | None:
+    """The `cellctl.recovered` record of a copy `recover` wrote, None for any other file.
+
+    Its header says who wrote the file (a few bytes: every recording is asked), and a
+    copy's record is written after its messages, so it is read through the copy's
+    metadata index (the whole file only when that index is unreadable)."""
+    try:
+        with open(path, "rb") as stream:
+            head = stream.read(4096)
+            if not _library(head).endswith(_LIBRARY_MARK):
+                return None
+            stream.seek(0)
+            try:
+                records = [(m.name, dict(m.metadata))
+                           for m in SeekingReader(stream).iter_metadata()]
+            except (McapError, struct.error, ValueError, EOFError):
+                reader = RecordingReader(path, topics=())
+                for _ in reader.batches():
+                    pass
+                records = reader.metadata
+    except OSError:
+        return None  # the replay that follows says why the file cannot be read
+    return next((data for name, data in records if name == schemas.RECOVERED_METADATA), None)
+
+
+def _library(head: bytes) -> str:
+    """The library string of the MCAP header at the start of `head` ('' when there is none)."""
+    try:
+        if head[:8] != MAGIC or head[8] != _HEADER_OPCODE:
+            return ""
+        profile = struct.unpack_from("<I", head, 17)[0]
+        size = struct.unpack_from("<I", head, 21 + profile)[0]
+        return head[25 + profile: 25 + profile + size].decode("utf-8", "replace")
+    except (IndexError, struct.error):
+        return ""
