@@ -241,14 +241,15 @@ class _Copy:
 
 
 def _copies(paths: Sequence[Path]) -> dict[Path, _Copy]:
-    """The recovered copies among `paths` (their header says so), with their originals."""
+    """The recovered copies among `paths` (their header says so), with their originals (a
+    file of the name its record gives as its source, beside it if there are several; one
+    copy for each: a second copy of the same file is read as a file of its own)."""
+    records = {p: r for p in paths if (r := copy_record(p)) is not None}
     found: dict[Path, _Copy] = {}
-    for path in paths:
-        record = copy_record(path)
-        if record is None:
-            continue
+    for path, record in records.items():
+        taken = {c.original for c in found.values()}
         name = Path(record.get("source", "")).name
-        same = [p for p in paths if p.name == name and p != path and p not in found]
+        same = [p for p in paths if p.name == name and p not in records and p not in taken]
         original = next((p for p in same if p.parent == path.parent), same[0] if same else None)
         found[path] = _Copy(recovered_from(record), original)
     return found
