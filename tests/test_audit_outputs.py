@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import io
 import re
 import shutil
@@ -14,7 +15,7 @@ from synthetic import SyntheticCell, example_config
 
 from cellctl.audit import replay as replay_module
 from cellctl.audit.replay import expand_paths
-from cellctl.audit.report import ControlLimits, angle_spread, pareto, valve_figures
+from cellctl.audit.report import ControlLimits, angle_spread, i_chart, pareto, valve_figures
 from cellctl.audit.verify import Verdict
 from cellctl.cli import main
 from cellctl.config import CellConfig
@@ -217,6 +218,23 @@ def test_pareto_orders_faults_by_count(split_run: Path) -> None:
     faults = pareto(rows)
     assert sorted(n for _, n in faults) == [5, 5, 5]
     assert {f for f, _ in faults} == {"1 ESTOP", "8 MARKERS_INVALID", "9 OUT_OF_LIMITS"}
+
+
+@pytest.mark.parametrize("spacing_s", [0.0, 40.0, 3 * 3600.0])  # as recorded, a cell, a month
+def test_the_time_axis_labels_are_short_whatever_the_span(split_run: Path,
+                                                          spacing_s: float) -> None:
+    """Level labels of a few characters and the date once: the fixed margins cut long ones
+    (rotated date and time, or seconds to the microsecond) off."""
+    pytest.importorskip("matplotlib")
+    rows = [r for r in replay_module.replay(expand_paths([split_run])).rows if r.rms_mm]
+    if spacing_s:
+        rows = [dataclasses.replace(r, started=1.74e9 + i * spacing_s) for i, r in enumerate(rows)]
+    chart = i_chart(rows, "title")
+    assert chart is not None
+    texts = set(re.findall(r"<text[^>]*>([^<]*)</text>", chart[0])) - {"title", "RMS residual, mm"}
+    dated = [t for t in texts if re.search(r"\b20\d\d\b", t)]
+    assert len(dated) == 1, texts
+    assert all(len(t) <= 6 for t in texts - set(dated)), texts
 
 
 @pytest.mark.skipif(shutil.which("chromium") is None, reason="chromium is not installed")

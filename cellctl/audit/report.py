@@ -24,6 +24,7 @@ from cellctl.audit.replay import AuditRow, ReplayResult, totals
 from cellctl.audit.verify import FAILING, Verdict
 
 if TYPE_CHECKING:
+    from matplotlib.axes import Axes
     from matplotlib.figure import Figure
 
 #: the I-chart's limits: mean ± 2.66 × mean moving range (3 sigma, with d2 = 1.128)
@@ -152,6 +153,16 @@ def _times(rows: Sequence[AuditRow]) -> np.ndarray:
     return np.array([datetime.fromtimestamp(r.started) for r in rows], dtype="datetime64[ms]")
 
 
+def _time_axis(ax: Axes) -> None:
+    """Short, level time labels (the date once, at the end of the axis), which fit the fixed
+    margins whatever the span: rotated full dates and times are cut off at the bottom."""
+    from matplotlib.dates import AutoDateLocator, ConciseDateFormatter
+
+    locator = AutoDateLocator()
+    ax.xaxis.set_major_locator(locator)
+    ax.xaxis.set_major_formatter(ConciseDateFormatter(locator))
+
+
 def i_chart(rows: Sequence[AuditRow], title: str) -> tuple[str, ControlLimits] | None:
     """The RMS residual of `rows` over time with its control limits (None below 2 points)."""
     points = [r for r in rows if r.rms_mm is not None]
@@ -171,7 +182,7 @@ def i_chart(rows: Sequence[AuditRow], title: str) -> tuple[str, ControlLimits] |
         ax.plot([t[i] for i in out], [values[i] for i in out], "o", color="#c33", markersize=4)
     ax.set_title(title, fontsize=10)
     ax.set_ylabel("RMS residual, mm")
-    fig.autofmt_xdate()
+    _time_axis(ax)
     return _svg(fig), limits
 
 
@@ -185,7 +196,7 @@ def calibration_chart(rows: Sequence[AuditRow]) -> str | None:
             markersize=3)
     ax.set_title("Calibration RMS residual", fontsize=10)
     ax.set_ylabel("mm")
-    fig.autofmt_xdate()
+    _time_axis(ax)
     return _svg(fig)
 
 
