@@ -181,9 +181,11 @@ def test_the_report_holds_every_section_and_loads_nothing(report: Path, split_ru
 def test_the_report_filters_as_replay_does(split_run: Path, tmp_path: Path) -> None:
     pytest.importorskip("matplotlib")
     out = tmp_path / "r.html"
-    assert cli("report", str(split_run), "--valve", "103", "--out", str(out))[0] == 0
+    assert cli("report", str(split_run), "--valve", "103", "--since", "2000-01-01T08:30",
+               "--out", str(out))[0] == 0
     page = out.read_text(encoding="utf-8")
     assert "RMS residual, valve 103" in page and "valve 101" not in page
+    assert "--since 2000-01-01T08:30:00" in page and "--valve 103" in page  # as given
     assert "No calibration in the selection" in page
 
 

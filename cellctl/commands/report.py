@@ -11,6 +11,7 @@ written and it is not (or when it could not be written), 2 on bad arguments.
 from __future__ import annotations
 
 import argparse
+from datetime import datetime
 
 from cellctl.audit.replay import totals
 from cellctl.commands.selection import add_out, add_selection, audit, checked_inputs
@@ -27,10 +28,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _selection(args: argparse.Namespace) -> str:
+    """The files and filters, in the page's words: times as the command line gives them
+    (ISO 8601, here with the zone they were read in), not as epoch seconds."""
     words = ["Recordings: " + ", ".join(str(p) for p in args.paths) + "."]
-    for name in ("since", "until", "valve"):
+    for name in ("since", "until"):
         if getattr(args, name) is not None:
-            words.append(f"--{name} {getattr(args, name)}")
+            when = datetime.fromtimestamp(getattr(args, name)).astimezone()
+            words.append(f"--{name} {when.isoformat(timespec='seconds')}")
+    if args.valve is not None:
+        words.append(f"--valve {args.valve}")
     return " ".join(words)
 
 
