@@ -100,3 +100,18 @@ def test_two_runs_of_the_synthetic_script_into_one_directory_audit_ok(
     assert doc["ok"] and len(doc["cycles"]) == 8 and not doc["problems"]
     assert len({c["cycle_id"] for c in doc["cycles"]}) == 8
     assert doc["chain"]["ok"] and len(doc["chain"]["files"]) == 2
+
+
+@pytest.mark.slow
+def test_the_runtime_restarted_into_the_same_directory_audits_ok(tmp_path: Path) -> None:
+    """The whole simulated cell (cellctl demo, its own process) run twice into one log dir."""
+    for _ in range(2):
+        demo = subprocess.run([sys.executable, "-m", "cellctl.cli", "demo", "--cycles", "2",
+                               "--logs", str(tmp_path)], capture_output=True, text=True,
+                              timeout=120)
+        assert demo.returncode == 0, demo.stdout + demo.stderr
+    files = expand_paths([tmp_path])
+    result = replay(files)
+    assert len(files) == 2 and result.ok, totals(result)
+    assert result.counts["verified"] == 6 and len({r.cycle_id for r in result.rows}) == 6
+    assert result.chain.files[files[1].name].startswith("OK (after the file before it)")
