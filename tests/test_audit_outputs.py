@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import io
 import re
 import shutil
@@ -14,7 +15,7 @@ from synthetic import SyntheticCell, example_config
 
 from cellctl.audit import replay as replay_module
 from cellctl.audit.replay import expand_paths
-from cellctl.audit.report import ControlLimits, angle_spread, pareto, valve_figures
+from cellctl.audit.report import ControlLimits, angle_spread, i_chart, pareto, valve_figures
 from cellctl.audit.verify import Verdict
 from cellctl.cli import main
 from cellctl.config import CellConfig
@@ -51,7 +52,9 @@ def split_run(tmp_path_factory: pytest.TempPathFactory, config: CellConfig) -> P
 
 @pytest.fixture(scope="module")
 def two_runs(tmp_path_factory: pytest.TempPathFactory, config: CellConfig) -> Path:
-    """Two runs in one directory: the second one's cycle ids are the first one's again."""
+    """Two runs in one directory whose second one's cycle ids are the first one's again (two
+    cells that do not go on from one another: the runtime never repeats an id; a restart is
+    SyntheticCell.restart, tests/test_audit_restart.py)."""
     log_dir = tmp_path_factory.mktemp("runs")
     for _ in range(2):
         with Recorder(log_dir, _metadata(config)) as recorder:
@@ -178,9 +181,11 @@ def test_the_report_holds_every_section_and_loads_nothing(report: Path, split_ru
 def test_the_report_filters_as_replay_does(split_run: Path, tmp_path: Path) -> None:
     pytest.importorskip("matplotlib")
     out = tmp_path / "r.html"
-    assert cli("report", str(split_run), "--valve", "103", "--out", str(out))[0] == 0
+    assert cli("report", str(split_run), "--valve", "103", "--since", "2000-01-01T08:30",
+               "--out", str(out))[0] == 0
     page = out.read_text(encoding="utf-8")
     assert "RMS residual, valve 103" in page and "valve 101" not in page
+    assert "--since 2000-01-01T08:30:00" in page and "--valve 103" in page  # as given
     assert "No calibration in the selection" in page
 
 
@@ -215,6 +220,23 @@ def test_pareto_orders_faults_by_count(split_run: Path) -> None:
     faults = pareto(rows)
     assert sorted(n for _, n in faults) == [5, 5, 5]
     assert {f for f, _ in faults} == {"1 ESTOP", "8 MARKERS_INVALID", "9 OUT_OF_LIMITS"}
+
+
+@pytest.mark.parametrize("spacing_s", [0.0, 40.0, 3 * 3600.0])  # as recorded, a cell, a month
+def test_the_time_axis_labels_are_short_whatever_the_span(split_run: Path,
+                                                          spacing_s: float) -> None:
+    """Level labels of a few characters and the date once: the fixed margins cut long ones
+    (rotated date and time, or seconds to the microsecond) off."""
+    pytest.importorskip("matplotlib")
+    rows = [r for r in replay_module.replay(expand_paths([split_run])).rows if r.rms_mm]
+    if spacing_s:
+        rows = [dataclasses.replace(r, started=1.74e9 + i * spacing_s) for i, r in enumerate(rows)]
+    chart = i_chart(rows, "title")
+    assert chart is not None
+    texts = set(re.findall(r"<text[^>]*>([^<]*)</text>", chart[0])) - {"title", "RMS residual, mm"}
+    dated = [t for t in texts if re.search(r"\b20\d\d\b", t)]
+    assert len(dated) == 1, texts
+    assert all(len(t) <= 6 for t in texts - set(dated)), texts
 
 
 @pytest.mark.skipif(shutil.which("chromium") is None, reason="chromium is not installed")
