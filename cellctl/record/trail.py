@@ -1,11 +1,16 @@
 """The recorder's side of the tamper-evident trail: chain state, signed heads, the key.
 
-The writer thread owns one `Trail`. It folds each chained message (`add`), seals each
-cycle summary (`seal`), writes a signed head record (`cellctl.chain.head`) into the
-file at every flush that has something new to vouch for (`head_record`), and turns a
-retention deletion into a chain link (`pruned`). On start, `resume` reads the tail of
-the newest file on disk (bounded: `TAIL_BYTES` at most) for its last head, so the
-chain continues from the last complete cycle after a kill -9 or a power cut. The
+The writer thread owns one `Trail`. It folds each chained message (`chain`), seals each
+cycle summary (`seal`), and turns a retention deletion into a chain link (`pruned`).
+A head record (`cellctl.chain.head`) goes into the file only when it matters
+(`head_record`): signed, every `sign_links` links or once the oldest unsigned link has
+waited `sign_seconds` (at a cycle end, or at the flush tick of a cell gone idle), at a
+file's open and close, and unsigned at least every `_HEAD_EVERY_BYTES` so that one is
+always near the end. A signature costs ~60 us, more than the chain itself: signing a
+batch of links amortises it (the chain is what makes every link count, the signature
+vouches for them all at once). On start, `resume` takes the newest file's last link
+(`chain_end`: its last head, then the few records after it, read from the data), so
+the chain continues from the last complete cycle after a kill -9 or a power cut. The
 hash arithmetic is in cellctl.record.chain (pure); this module adds the key and files.
 
 Key handling: the Ed25519 private key is `<state_dir>/recording_key.pem` (PKCS#8 PEM,
@@ -22,15 +27,18 @@ import time
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from typing import IO
 
 import orjson
 import structlog
+import zstandard
 from cryptography.exceptions import InvalidSignature
 from cryptography.hazmat.primitives import serialization
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
-from mcap.records import Metadata
+from mcap.records import Channel, Message, Metadata
+from mcap.stream_reader import StreamReader
 
 from cellctl.record import schemas
 from cellctl.record.chain import (
@@ -42,6 +50,7 @@ from cellctl.record.chain import (
     pruned_link,
     seal,
     seal_tail,
+    split_chain,
     with_chain,
 )
 from cellctl.record.reader import MAGIC
@@ -57,11 +66,15 @@ PUBLIC_KEY_FILE = "recording_key.pub.pem"
 #: `_HEAD_EVERY_BYTES`, so the last one is within this of the end)
 TAIL_BYTES = 4 * 1024 * 1024
 _HEAD_EVERY_BYTES = 1024 * 1024
-#: a head is signed at most this often (a signature costs ~30-120 us): the flush tick signs
-#: the newest head once it is due, and closing a file signs its last
-SIGN_SECONDS = 1.0
+#: the signing cadence's defaults (`recording.sign_links`, `recording.sign_seconds`, whose
+#: reasoning is in docs/config.md): a head is signed once this many links wait for a
+#: signature, or once the oldest of them has waited this long
+SIGN_LINKS = 16
+SIGN_SECONDS = 300.0
 _FIRST_TAIL = 64 * 1024
 _METADATA_OPCODE = 0x0C
+#: what reading past the last head stops at: the cut (or the damage) a crash left
+_READ_ERRORS = (McapError, ValueError, struct.error, zstandard.ZstdError)
 
 
 # -- keys ----------------------------------------------------------------------------------
@@ -145,6 +158,7 @@ class Tail:
     file: str
     head: dict[str, str] | None
     closed: bool = False  #: the file ends with MCAP's closing magic: the recorder finished it
+    offset: int = 0  #: where the head record starts in the file (0: no head found)
 
 
 def last_head(path: Path) -> Tail:
@@ -157,16 +171,18 @@ def last_head(path: Path) -> Tail:
                 start = max(0, size - span)
                 stream.seek(start)
                 buf = stream.read(size - start)
-                found = _find_head(buf)
+                found, at = _find_head(buf)
                 if found is not None or start == 0 or span >= TAIL_BYTES:
-                    return Tail(path.name, found, buf.endswith(MAGIC))
+                    return Tail(path.name, found, buf.endswith(MAGIC),
+                                start + at if found is not None else 0)
                 span *= 8
     except OSError as err:
         log.warning("recording_tail_unreadable", path=str(path), error=str(err))
         return Tail(path.name, None)
 
 
-def _find_head(buf: bytes) -> dict[str, str] | None:
+def _find_head(buf: bytes) -> tuple[dict[str, str] | None, int]:
+    """The last head record in `buf` and where its record starts in `buf`."""
     name = HEAD_RECORD.encode()
     at = len(buf)
     while (at := buf.rfind(name, 0, at)) >= 13:
@@ -180,55 +196,145 @@ def _find_head(buf: bytes) -> dict[str, str] | None:
                 except (McapError, ValueError, struct.error):  # a false match: look further back
                     continue
                 if record.name == HEAD_RECORD:
-                    return dict(record.metadata)
+                    return dict(record.metadata), start
+    return None, 0
+
+
+@dataclass(frozen=True)
+class ChainEnd:
+    """Where a file's chain ends: what the next file continues from, or retention records."""
+
+    file: str
+    first: str  #: the link the file continued from ("" when it has no chain)
+    last: str  #: its last link on disk ("" when it has no chain)
+    links: int  #: links in the file
+    closed: bool  #: the recorder closed it (else a crash or power cut ended it)
+    after_head: int = 0  #: links found after its last head record (read from the data)
+
+
+def chain_end(path: Path) -> ChainEnd:
+    """The last link of `path` on disk. A closed file's last head is its last link (the
+    close writes it); in a file a crash ended, heads are only written when signed (or
+    every MB), so the links after the last head are read from the records that follow
+    it (a few cycles, at most about a MB): every summary's link, every retention or tail
+    record, up to the cut. Cost: the tail scan, the first chunk (the channel ids) and
+    what follows the last head."""
+    tail = last_head(path)
+    head = tail.head or {}
+    end = ChainEnd(path.name, head.get("first", ""), head.get("head", ""),
+                   int(head.get("links", 0) or 0), tail.closed)
+    if tail.closed:
+        return end
+    try:
+        with open(path, "rb") as stream:
+            return _links_after(stream, tail.offset, end)
+    except OSError as err:
+        log.warning("recording_tail_unreadable", path=str(path), error=str(err))
+        return end
+
+
+def _links_after(stream: IO[bytes], offset: int, end: ChainEnd) -> ChainEnd:
+    """`end` (the last head's, or nothing at `offset` 0) advanced over the records from
+    `offset` to where the file stops being readable."""
+    first, last, links, after = end.first, end.last, end.links, 0
+    cycle_channel = _channel_id(stream, schemas.CYCLE)
+    if offset:
+        stream.seek(offset)
+    else:  # no head: from the start (the run metadata names where the file's chain began)
+        stream.seek(len(MAGIC))
+    try:
+        for record in StreamReader(stream, skip_magic=True, validate_crcs=True).records:
+            if isinstance(record, Message):
+                if record.channel_id == cycle_channel:
+                    _body, field = split_chain(record.data)
+                    if isinstance(field, dict) and isinstance(field.get("hash"), str):
+                        last, links, after = field["hash"], links + 1, after + 1
+            elif isinstance(record, Channel) and record.topic == schemas.CYCLE:
+                cycle_channel = record.id
+            elif isinstance(record, Metadata):
+                data = record.metadata
+                if record.name in (PRUNED_RECORD, TAIL_RECORD):
+                    last, links, after = data.get("hash", last), links + 1, after + 1
+                elif record.name == HEAD_RECORD:
+                    first, last = data.get("first", first), data.get("head", last)
+                    links = int(data.get("links", links) or 0)
+                elif record.name == schemas.RUN_METADATA and "chain_previous" in data:
+                    first = last = data["chain_previous"]
+    except _READ_ERRORS:
+        pass  # the cut: everything before it counts
+    return ChainEnd(end.file, first, last, links, end.closed, after)
+
+
+def _channel_id(stream: IO[bytes], topic: str) -> int | None:
+    """The channel id of `topic`, from a file's first chunk (the recorder registers every
+    channel there, before any message)."""
+    stream.seek(0)
+    try:
+        for record in StreamReader(stream, validate_crcs=True).records:
+            if isinstance(record, Channel) and record.topic == topic:
+                return record.id
+            if isinstance(record, Message):
+                return None
+    except _READ_ERRORS:
+        pass
     return None
 
 
 def describe_pruned(path: Path) -> PrunedFile:
-    """What a file about to be deleted by retention held of the chain (from its last head)."""
-    head = last_head(path).head or {}
-    return {"file": path.name, "first": head.get("first", ""), "last": head.get("head", ""),
-            "links": int(head.get("links", 0))}
+    """What a file about to be deleted by retention held of the chain (its last link)."""
+    end = chain_end(path)
+    return {"file": path.name, "first": end.first, "last": end.last, "links": end.links}
 
 
 class Trail:
-    """The chain as the writer keeps it: the head, the fold in progress, the signer."""
+    """The chain as the writer keeps it: the head, the fold in progress, the signer, and the
+    cadence of its signatures (`sign_links`, `sign_seconds`: `sign_due`)."""
 
-    def __init__(self, key: Ed25519PrivateKey | None) -> None:
+    def __init__(self, key: Ed25519PrivateKey | None, *, sign_links: int = SIGN_LINKS,
+                 sign_seconds: float = SIGN_SECONDS) -> None:
+        if sign_links < 1 or not sign_seconds > 0:
+            raise ValueError("sign_links must be >= 1 and sign_seconds > 0")
         self._key = key
         self._key_id = key_id(key.public_key()) if key is not None else ""
+        self._sign_links = sign_links
+        self._sign_seconds = sign_seconds
         self.head = GENESIS
         self._digest = Digest()
+        self._fold = self._digest.add
         self._first = GENESIS
         self._links = 0
         self._written = ""  #: the head last written to the file
         self._written_at = 0  #: file offset of that write
-        self._signed = ""  #: the head last signed
-        self._signed_time = -SIGN_SECONDS
+        self._signed = ""  #: the head last signed (in this file)
+        self._waiting = 0  #: links sealed since the last signature
+        self._waiting_since = 0.0  #: monotonic time the first of them was sealed
+        self._opened = False  #: a file was just opened: its first head is written (signed)
         self.resumed: dict[str, str] = {}  #: what the run continued from (file metadata)
 
     def resume(self, newest: Path | None) -> None:
-        """Continue from the last head of `newest` (the newest recording on disk, or None)."""
+        """Continue from the last link of `newest` (the newest recording on disk, or None)."""
         if newest is None:
             self.resumed = {"chain_resumed": "new log directory"}
             return
-        tail = last_head(newest)
-        if tail.head is None or not tail.head.get("head"):
+        end = chain_end(newest)
+        if not end.last:
             self.resumed = {"chain_resumed": f"no chain head in {newest.name}: chain restarts",
                             "chain_previous_file": newest.name}
             log.warning("recording_chain_restarts", newest=str(newest))
             return
-        self.head = tail.head["head"]
-        how = "" if tail.closed else " (it did not close: a crash or power cut)"
+        self.head = end.last
+        how = "" if end.closed else " (it did not close: a crash or power cut)"
         self.resumed = {"chain_resumed": f"from the last head of {newest.name}{how}",
                         "chain_previous_file": newest.name}
-        log.info("recording_chain_resumed", newest=str(newest), head=self.head)
+        log.info("recording_chain_resumed", newest=str(newest), head=self.head,
+                 unsigned_links=end.after_head)
 
     def open_file(self) -> dict[str, str]:
         """The chain fields of a new file's run metadata: where its links continue from."""
         self._first, self._links, self._written, self._written_at = self.head, 0, "", 0
-        self._signed = ""
+        self._signed, self._opened = "", True
         self._digest = Digest()
+        self._fold = self._digest.add
         fields = {"chain_previous": self.head, **self.resumed}
         self.resumed = {}
         return fields
@@ -236,22 +342,21 @@ class Trail:
     def chain(self, topic: str, t_ns: int, data: bytes) -> bytes:
         """A message about to be added to the file, as it is to be written: folded into the
         chain, or, a cycle summary, sealing it (its `chain` field added)."""
-        if topic == schemas.CYCLE:
-            return with_chain(data, self.seal(data))
         if topic in CHAINED_TOPICS:
-            self._digest.add(topic, t_ns, data)
+            self._fold(topic, t_ns, data)
+        elif topic == schemas.CYCLE:
+            return with_chain(data, self.seal(data))
         return data
 
     def seal(self, body: bytes) -> ChainField:
         chain = seal(body, self.head, self._digest)
-        self.head = chain["hash"]
-        self._links += 1
+        self._advance(chain["hash"])
         return chain
 
     def pruned(self, entry: PrunedFile) -> dict[str, str]:
         """The chain link of a file retention deleted, as a metadata map to record."""
-        previous, self.head = self.head, pruned_link(self.head, entry)
-        self._links += 1
+        previous = self.head
+        self._advance(pruned_link(previous, entry))
         return {**{k: str(v) for k, v in entry.items()}, "previous": previous, "hash": self.head}
 
     def tail_record(self, file: str) -> dict[str, str] | None:
@@ -260,29 +365,43 @@ class Trail:
         if not self._digest.count:
             return None
         tail = seal_tail(file, self.head, self._digest)
-        self.head = tail["hash"]
-        self._links += 1
+        self._advance(tail["hash"])
         # the name it was written under: a copy or a renamed file still checks
         return {"file": file, **{k: str(v) for k, v in tail.items()}}
 
-    @property
-    def unsigned(self) -> bool:
-        """A head newer than the last signature: the next flush tick signs it."""
-        return self._key is not None and self.head != self._signed
+    def _advance(self, link: str) -> None:
+        self.head = link
+        self._links += 1
+        if not self._waiting:
+            self._waiting_since = time.monotonic()
+        self._waiting += 1
 
-    def head_record(self, file: str, offset: int, *, sign: bool = False) -> dict[str, str] | None:
-        """The head record to write at a flush at file `offset`, or None when the last one
-        written still holds (same head, signed if due, and near enough to the end for
-        `last_head`). Signed when due (SIGN_SECONDS) or `sign` (a file's close)."""
-        now = time.monotonic()
-        due = self.unsigned and (sign or now - self._signed_time >= SIGN_SECONDS)
-        if (self.head == self._written and not due
-                and offset - self._written_at < _HEAD_EVERY_BYTES):
+    def sign_due(self, now: float) -> bool:
+        """The head is to be signed at this flush: a new file's first, or links that have
+        waited long enough (`sign_links` of them, or the oldest `sign_seconds`)."""
+        return self._key is not None and self.head != self._signed and (
+            self._opened or (self._waiting > 0 and (
+                self._waiting >= self._sign_links
+                or now - self._waiting_since >= self._sign_seconds)))
+
+    def head_record(self, file: str, offset: int, *, close: bool = False,
+                    now: float | None = None) -> dict[str, str] | None:
+        """The head record to write at a flush at file `offset`, or None when none is due:
+        one is written when signed (`sign_due`, or a file's `close`), at a file's open and
+        close (signed or, without a key, not), and at least every `_HEAD_EVERY_BYTES` (so
+        that `last_head` finds one near the end). A cycle end between writes none: a
+        restart reads the links after the last head from the data (`chain_end`)."""
+        now = time.monotonic() if now is None else now
+        forced = close or self._opened
+        sign = self._key is not None and self.head != self._signed and (
+            close or self.sign_due(now))
+        if not (sign or (forced and self.head != self._written)
+                or offset - self._written_at >= _HEAD_EVERY_BYTES):
             return None
         record = {"file": file, "first": self._first, "head": self.head,
                   "links": str(self._links), "key_id": self._key_id, "signature": ""}
-        if due and self._key is not None:
+        if sign and self._key is not None:
             record["signature"] = self._key.sign(signed_bytes(record)).hex()
-            self._signed, self._signed_time = self.head, now
-        self._written, self._written_at = self.head, offset
+            self._signed, self._waiting = self.head, 0
+        self._written, self._written_at, self._opened = self.head, offset, False
         return record

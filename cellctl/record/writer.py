@@ -80,6 +80,8 @@ from cellctl.record.rotation import (
 from cellctl.record.trail import (
     HEAD_RECORD,
     PRUNED_RECORD,
+    SIGN_LINKS,
+    SIGN_SECONDS,
     TAIL_RECORD,
     Trail,
     describe_pruned,
@@ -200,20 +202,20 @@ class _File:
         if self.dirty:
             self.chunks += 1
         self.writer.flush()
-        self._write_head(sign=False)
+        self._write_head(close=False)
         if fsync:
             os.fsync(self.stream.fileno())
         self.dirty = False
         self.written_end = self.stream.tell()
 
-    def _write_head(self, sign: bool) -> None:
-        """The chain head after the chunk just finished (cellctl.record.trail): what a restart
-        continues from, signed when due."""
-        head = self.trail.head_record(self.path.name, self.stream.tell(), sign=sign)
+    def _write_head(self, close: bool) -> None:
+        """The chain head after the chunk just finished, when one is due (signed, a file's
+        open or close: cellctl.record.trail's cadence); a cycle end writes none."""
+        head = self.trail.head_record(self.path.name, self.stream.tell(), close=close)
         if head is not None:
             self.writer.add_metadata(HEAD_RECORD, head)
             self.stream.flush()
-            if head["signature"]:  # at most once a second: the journal's copy of the head
+            if head["signature"]:  # the journal's copy of the head (docs/audits.md)
                 log.info("recording_chain_signed", file=head["file"], head=head["head"],
                          links=head["links"])
 
@@ -245,7 +247,7 @@ class _File:
             tail = self.trail.tail_record(self.path.name)
             if tail is not None:
                 self.writer.add_metadata(TAIL_RECORD, tail)
-            self._write_head(sign=True)
+            self._write_head(close=True)
             self.writer.finish()
             self.stream.flush()
             os.fsync(self.stream.fileno())
@@ -273,6 +275,8 @@ class Recorder:
         markers_hz: float = 20.0,
         reserve_bytes: int = 0,
         signing_key: Path | None = None,
+        sign_links: int = SIGN_LINKS,
+        sign_seconds: float = SIGN_SECONDS,
         on_message: Callable[[str, int, bytes], None] | None = None,
         every_robot_line: bool = False,
         link_summary_seconds: float = 60.0,
@@ -290,7 +294,9 @@ class Recorder:
         self._health = RecorderHealth()
         #: the Ed25519 key that signs the chain heads (cellctl.record.trail; None: unsigned)
         self._signing_key = signing_key
-        self._trail = Trail(None)
+        #: the signing cadence (`recording.sign_links`, `recording.sign_seconds`)
+        self._sign_links, self._sign_seconds = sign_links, sign_seconds
+        self._trail = Trail(None, sign_links=sign_links, sign_seconds=sign_seconds)
         #: a tap given every message written, on the writer thread (`(topic, log_time_ns,
         #: json bytes)`: the live view); it must not block
         self._on_message = on_message
@@ -351,7 +357,8 @@ class Recorder:
             raise RuntimeError("a Recorder starts once")
         self._log_dir.mkdir(parents=True, exist_ok=True)
         self._trail = Trail(load_or_create_key(self._signing_key)
-                            if self._signing_key is not None else None)
+                            if self._signing_key is not None else None,
+                            sign_links=self._sign_links, sign_seconds=self._sign_seconds)
         newest = recording_files(self._log_dir)
         self._trail.resume(newest[-1] if newest else None)
         self._open_file()
@@ -632,7 +639,8 @@ class Recorder:
                 return
             self._report_drops()
             self._write_link_summary(time.time_ns())
-            if self._file is not None and (self._file.dirty or self._trail.unsigned):
+            # an idle cell's head that has waited is signed here (no cycle end will)
+            if self._file is not None and (self._file.dirty or self._trail.sign_due(now)):
                 self._file.flush(fsync=False)
             self._maybe_split(now)
             if self._file is not None:

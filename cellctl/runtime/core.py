@@ -172,6 +172,7 @@ class CellRuntime:
             split_chunks=rec.split_chunks, retention_files=rec.keep_files,
             retention_bytes=rec.keep_bytes, reserve_bytes=rec.reserve_bytes,
             every_robot_line=rec.every_robot_line, signing_key=state_dir / RECORDING_KEY_FILE,
+            sign_links=rec.sign_links, sign_seconds=rec.sign_seconds,
             on_message=self.monitoring.tap)
         self.journal = CycleJournal(self.recorder, IdSequence(state_dir / SEQUENCE_FILE),
                                     self.monitoring.metrics)
