@@ -330,6 +330,10 @@ def test_after_kill_9_the_next_start_continues_the_chain_and_says_so(tmp_path: P
     # two cycles before the kill, one after, and the tail link sealing the robot link
     # summary written when the second run closed its file
     assert result.chain.links == 4
+    # heads are signed every recording.sign_links links: the two cycles before the kill came
+    # after the killed file's last (its start's), read back from the data, and replay says so
+    assert f"{killed.name}: the last 2 links are after the last signed head" in " ".join(
+        result.chain.notes)
 
 
 def test_a_long_stretch_without_cycles_keeps_a_head_near_the_end(tmp_path: Path) -> None:
