@@ -9,10 +9,11 @@
    1 % e-stopped): cycles verified per second, median of 3 runs (target >= 2,000/s),
    beside a bare read of the same file with mcap's own reader (the ratio), and the
    --full path on a sample;
-4. the hash chain and the head signature on the writer thread: us per cycle for the
-   chain alone (every message of a recorded cycle folded, its summary sealed, the head
-   record built) and with one Ed25519 signature a cycle (a real cell's cycles are longer
-   than the recorder's one signature a second), target < 50 us a cycle;
+4. the hash chain and the head signatures on the writer thread, us per cycle (target
+   < 50 us): the chain alone (every message of a recorded cycle folded, its summary
+   sealed); at the signing cadence (recording.sign_links / sign_seconds) with the cycles
+   40 s apart, the signatures and their head records amortised; and one signed head
+   record a cycle (the cadence's worst case, and the recorder before it);
 5. parallel replay: the same number of cycles split over several files of one run,
    replayed with 1 and with N jobs (`replay --jobs`, default N = the CPU count), each
    beside a bare mcap read of the files (target: N jobs close to N times one);
@@ -24,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import hashlib
+import io
 import os
 import statistics
 import sys
@@ -37,11 +39,13 @@ from typing import Any
 
 import numpy as np
 from mcap.reader import make_reader
+from mcap.writer import Writer
 
 from cellctl.audit.replay import expand_paths, replay, to_json
 from cellctl.record import Recorder, RunMetadata, schemas
+from cellctl.record.chain import split_chain
 from cellctl.record.reader import RecordingReader
-from cellctl.record.trail import Trail, load_or_create_key
+from cellctl.record.trail import HEAD_RECORD, SIGN_LINKS, SIGN_SECONDS, Trail, load_or_create_key
 
 # the synthetic cell is a test fixture (tests/synthetic.py), not part of the package
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
@@ -174,36 +178,94 @@ def bare_read(path: Path) -> tuple[float, int]:
     return time.perf_counter() - t0, n
 
 
-def chain_cost(path: Path, key_path: Path,
-               rounds: int = 2000) -> tuple[float, float, float, int]:
-    """(us per cycle for the chain, the same with a signature, SHA-256 alone over the
-    cycle's bytes, messages a cycle): the writer thread's chain work on the messages of
-    one recorded cycle, `rounds` times; the bare hash is the floor on this machine."""
+#: the production cycle time the signing cadence is costed at (docs/config.md: real cycles
+#: take ~40 s, START to home)
+PRODUCTION_CYCLE_SECONDS = 40.0
+
+
+@dataclass
+class ChainCost:
+    """The hash chain and the head signatures on the writer thread, us per cycle."""
+
+    messages: int  #: chained messages of the cycle measured
+    sha_us: float  #: SHA-256 alone over the cycle's bytes: the floor on this machine
+    chain_us: float  #: fold and seal, no head record (what a cycle end costs between heads)
+    sign_us: float  #: one Ed25519 signature of a head, and its record written
+    cadence_us: float  #: at the cadence, cycles PRODUCTION_CYCLE_SECONDS apart, amortised
+    cycles_per_signature: float  #: ... how many cycles a signature covers there
+    every_cycle_us: float  #: a signed head record every cycle: the cadence's worst case
+    #: (cycles more than sign_seconds apart), and the recorder before it at real cycle times
+
+
+def chain_cost(path: Path, key_path: Path, rounds: int = 1000) -> ChainCost:
+    """The writer thread's chain work on the messages of one recorded cycle, `rounds`
+    times, the cycles `PRODUCTION_CYCLE_SECONDS` apart on a simulated clock (the trail's
+    cadence reads it), every head record due written to a real MCAP writer; CPU time of
+    this thread (a loaded machine's waits are not counted, its slower caches are)."""
     cycle: list[tuple[str, int, bytes]] = []
     summaries = 0
     for msg in RecordingReader(path):
-        cycle.append((msg.topic, msg.log_time, msg.data))
         if msg.topic == schemas.CYCLE:
+            body, _chain = split_chain(msg.data)
+            cycle.append((msg.topic, msg.log_time, body))  # as the writer gets it: unsealed
             summaries += 1
             if summaries == 2:  # the second production cycle: the first follows the calibration
                 break
             cycle.clear()
+        else:
+            cycle.append((msg.topic, msg.log_time, msg.data))
     key = load_or_create_key(key_path)
-    figures = []
-    for sign in (False, True):
-        trail = Trail(key)
+    clock = [0.0]
+
+    def run(trail: Trail) -> tuple[float, int]:
+        """(us of CPU per cycle over `rounds` cycles, signatures)."""
+        writer = Writer(io.BytesIO())
+        writer.start()
         trail.open_file()
-        t0 = time.perf_counter()
+        signatures = 0
+        t0 = time.thread_time()  # this thread's CPU: what the writer thread spends
         for n in range(rounds):
+            clock[0] = n * PRODUCTION_CYCLE_SECONDS
             for topic, t_ns, data in cycle:
                 trail.chain(topic, t_ns, data)
-            trail.head_record(path.name, n * 10_000, sign=sign)
-        figures.append((time.perf_counter() - t0) / rounds * 1e6)
+            head = trail.head_record(path.name, n * 5000)  # ~5 kB a cycle recorded
+            if head is not None:
+                writer.add_metadata(HEAD_RECORD, head)
+                signatures += bool(head["signature"])
+        return (time.thread_time() - t0) / rounds * 1e6, signatures
+
+    def now() -> float:
+        return clock[0]
+
+    runs: dict[str, list[float]] = {"chain": [], "cadence": [], "every": []}
+    for _ in range(5):  # interleaved, medians: the load drifts less between the three
+        runs["chain"].append(run(Trail(None, clock=now))[0])
+        cadence, signatures = run(Trail(key, clock=now))
+        runs["cadence"].append(cadence)
+        runs["every"].append(run(Trail(key, sign_links=1, clock=now))[0])
+    chain_us, cadence_us, every_cycle_us = (statistics.median(runs[k])
+                                            for k in ("chain", "cadence", "every"))
     everything = b"".join(data for _topic, _t, data in cycle)
-    t0 = time.perf_counter()
+    t0 = time.thread_time()
     for _ in range(rounds):
         hashlib.sha256(everything).digest()
-    return figures[0], figures[1], (time.perf_counter() - t0) / rounds * 1e6, len(cycle)
+    sha_us = (time.thread_time() - t0) / rounds * 1e6
+    return ChainCost(len(cycle), sha_us, chain_us, every_cycle_us - chain_us, cadence_us,
+                     rounds / max(1, signatures), every_cycle_us)
+
+
+def print_chain_cost(cost: ChainCost) -> None:
+    met = "met" if cost.cadence_us < 50 else "NOT met"
+    print(f"hash chain on the writer: {cost.chain_us:.1f} us a cycle ({cost.messages} messages; "
+          f"SHA-256 alone over their bytes {cost.sha_us:.1f} us); a signed head record "
+          f"{cost.sign_us:.1f} us")
+    print(f"  signed every {SIGN_LINKS} links or {SIGN_SECONDS:.0f} s (recording.sign_links, "
+          f"sign_seconds), cycles {PRODUCTION_CYCLE_SECONDS:.0f} s apart: "
+          f"{cost.cadence_us:.1f} us a cycle, a signature every "
+          f"{cost.cycles_per_signature:.1f} cycles (target < 50 us: {met})")
+    print(f"  one signed head a cycle: {cost.every_cycle_us:.1f} us (the recorder before the "
+          f"cadence, at real cycle times; now only cycles more than {SIGN_SECONDS:.0f} s "
+          "apart, at most one signature per that time)")
 
 
 def parallel_replay(log_dir: Path, cycles: int, jobs: int, files: int = 8) -> None:
@@ -250,13 +312,15 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--cycles", type=int, default=10_000)
     parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
-    parser.add_argument("--only", choices=("parallel", "report"),
+    parser.add_argument("--only", choices=("parallel", "report", "chain"),
                         help="only this part (the others take minutes)")
     args = parser.parse_args()
     if args.only:
         with tempfile.TemporaryDirectory() as tmp:
             if args.only == "parallel":
                 parallel_replay(Path(tmp), args.cycles, args.jobs)
+            elif args.only == "chain":
+                print_chain_cost(chain_cost(make_cycles(Path(tmp) / "r", 20), Path(tmp) / "key"))
             else:
                 report_time(expand_paths([make_cycles(Path(tmp), args.cycles).parent]))
         return
@@ -295,10 +359,7 @@ def main() -> None:
         full = replay([small], full=True)
         dt = time.perf_counter() - t0
         print(f"replay --full: {len(full.rows) / dt:.0f} cycles/s on {len(full.rows)} cycles")
-        chain_us, signed_us, sha_us, messages = chain_cost(small, root / "key.pem")
-        print(f"hash chain on the writer: {chain_us:.1f} us a cycle ({messages} messages; "
-              f"SHA-256 alone over their bytes {sha_us:.1f} us), {signed_us:.1f} us with one "
-              "head signature a cycle (target < 50 us)")
+        print_chain_cost(chain_cost(small, root / "key.pem"))
         report_time(paths)
         parallel_replay(root / "parallel", args.cycles, args.jobs)
 

@@ -62,28 +62,33 @@ class Digest:
     kept and hashed in one go at `take` (a few us a cycle, where a hash update per part
     costs a Python call each)."""
 
-    __slots__ = ("_parts",)
+    __slots__ = ("parts",)
 
     def __init__(self) -> None:
-        self._parts: list[bytes] = []
+        #: what `add` appends, three parts a message (the topic's TOPIC_BYTES, pack_header,
+        #: the data); the writer's hot loop appends to it itself (a Python call less a
+        #: message: cellctl.record.trail); `take` empties it in place
+        self.parts: list[bytes] = []
 
     def add(self, topic: str, log_time: int, data: bytes) -> None:
-        self._parts += (_TOPIC_BYTES.get(topic) or topic.encode(),
-                        _pack(log_time, len(data)), data)
+        self.parts += (TOPIC_BYTES.get(topic) or topic.encode(), pack_header(log_time, len(data)),
+                       data)
 
     @property
     def count(self) -> int:
-        return len(self._parts) // 3
+        return len(self.parts) // 3
 
     def take(self) -> tuple[str, int]:
         """The digest and count so far; starts over."""
-        found = hashlib.sha256(b"".join(self._parts)).hexdigest(), self.count
-        self._parts = []
+        found = hashlib.sha256(b"".join(self.parts)).hexdigest(), self.count
+        self.parts.clear()
         return found
 
 
-_TOPIC_BYTES = {topic: topic.encode() for topic in CHAINED_TOPICS}
-_pack = struct.Struct("<QQ").pack
+#: each chained topic's name as the digest takes it in
+TOPIC_BYTES = {topic: topic.encode() for topic in CHAINED_TOPICS}
+#: a message's log time and length as the digest takes them in
+pack_header = struct.Struct("<QQ").pack
 
 
 def canonical(fields: Mapping[str, Any]) -> bytes:
@@ -123,12 +128,8 @@ def split_chain(data: bytes) -> tuple[bytes, Any]:
 
 
 def link_hash(kind: LinkKind, previous: str, digest: str, body: bytes) -> str:
-    h = hashlib.sha256(_DOMAIN)
-    h.update(kind.encode())
-    h.update(bytes.fromhex(previous))
-    h.update(bytes.fromhex(digest))
-    h.update(body)
-    return h.hexdigest()
+    return hashlib.sha256(b"".join((_DOMAIN, kind.encode(), bytes.fromhex(previous),
+                                     bytes.fromhex(digest), body))).hexdigest()
 
 
 def seal(body: bytes, previous: str, digest: Digest) -> ChainField:

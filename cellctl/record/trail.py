@@ -24,7 +24,7 @@ import io
 import os
 import struct
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO
@@ -42,11 +42,12 @@ from mcap.stream_reader import StreamReader
 
 from cellctl.record import schemas
 from cellctl.record.chain import (
-    CHAINED_TOPICS,
     GENESIS,
+    TOPIC_BYTES,
     ChainField,
     Digest,
     PrunedFile,
+    pack_header,
     pruned_link,
     seal,
     seal_tail,
@@ -291,16 +292,18 @@ class Trail:
     cadence of its signatures (`sign_links`, `sign_seconds`: `sign_due`)."""
 
     def __init__(self, key: Ed25519PrivateKey | None, *, sign_links: int = SIGN_LINKS,
-                 sign_seconds: float = SIGN_SECONDS) -> None:
+                 sign_seconds: float = SIGN_SECONDS,
+                 clock: Callable[[], float] = time.monotonic) -> None:
         if sign_links < 1 or not sign_seconds > 0:
             raise ValueError("sign_links must be >= 1 and sign_seconds > 0")
         self._key = key
         self._key_id = key_id(key.public_key()) if key is not None else ""
         self._sign_links = sign_links
         self._sign_seconds = sign_seconds
+        self._clock = clock  #: the cadence's time (the bench simulates a cell's cycle time)
         self.head = GENESIS
         self._digest = Digest()
-        self._fold = self._digest.add
+        self._parts = self._digest.parts
         self._first = GENESIS
         self._links = 0
         self._written = ""  #: the head last written to the file
@@ -334,7 +337,7 @@ class Trail:
         self._first, self._links, self._written, self._written_at = self.head, 0, "", 0
         self._signed, self._opened = "", True
         self._digest = Digest()
-        self._fold = self._digest.add
+        self._parts = self._digest.parts
         fields = {"chain_previous": self.head, **self.resumed}
         self.resumed = {}
         return fields
@@ -342,8 +345,9 @@ class Trail:
     def chain(self, topic: str, t_ns: int, data: bytes) -> bytes:
         """A message about to be added to the file, as it is to be written: folded into the
         chain, or, a cycle summary, sealing it (its `chain` field added)."""
-        if topic in CHAINED_TOPICS:
-            self._fold(topic, t_ns, data)
+        prefix = TOPIC_BYTES.get(topic)
+        if prefix is not None:  # Digest.add, inline: this runs for every message recorded
+            self._parts += (prefix, pack_header(t_ns, len(data)), data)
         elif topic == schemas.CYCLE:
             return with_chain(data, self.seal(data))
         return data
@@ -373,7 +377,7 @@ class Trail:
         self.head = link
         self._links += 1
         if not self._waiting:
-            self._waiting_since = time.monotonic()
+            self._waiting_since = self._clock()
         self._waiting += 1
 
     def sign_due(self, now: float) -> bool:
@@ -391,7 +395,7 @@ class Trail:
         close (signed or, without a key, not), and at least every `_HEAD_EVERY_BYTES` (so
         that `last_head` finds one near the end). A cycle end between writes none: a
         restart reads the links after the last head from the data (`chain_end`)."""
-        now = time.monotonic() if now is None else now
+        now = self._clock() if now is None else now
         forced = close or self._opened
         sign = self._key is not None and self.head != self._signed and (
             close or self.sign_due(now))
