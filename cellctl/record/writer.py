@@ -639,9 +639,12 @@ class Recorder:
                 return
             self._report_drops()
             self._write_link_summary(time.time_ns())
-            # an idle cell's head that has waited is signed here (no cycle end will)
-            if self._file is not None and (self._file.dirty or self._trail.sign_due(now)):
-                self._file.flush(fsync=False)
+            if self._file is not None:
+                # an idle cell's head that has waited is signed here (no cycle end will),
+                # and made durable like a cycle end (once per sign_seconds at most)
+                signing = self._trail.sign_due(now)
+                if self._file.dirty or signing:
+                    self._file.flush(fsync=signing)
             self._maybe_split(now)
             if self._file is not None:
                 self._check_space()
