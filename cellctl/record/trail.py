@@ -223,7 +223,7 @@ def chain_end(path: Path) -> ChainEnd:
     tail = last_head(path)
     head = tail.head or {}
     end = ChainEnd(path.name, head.get("first", ""), head.get("head", ""),
-                   int(head.get("links", 0) or 0), tail.closed)
+                   _count(head.get("links", "")), tail.closed)
     if tail.closed:
         return end
     try:
@@ -258,12 +258,17 @@ def _links_after(stream: IO[bytes], offset: int, end: ChainEnd) -> ChainEnd:
                     last, links, after = data.get("hash", last), links + 1, after + 1
                 elif record.name == HEAD_RECORD:
                     first, last = data.get("first", first), data.get("head", last)
-                    links = int(data.get("links", links) or 0)
+                    links = _count(data.get("links", ""))
                 elif record.name == schemas.RUN_METADATA and "chain_previous" in data:
                     first = last = data["chain_previous"]
     except _READ_ERRORS:
         pass  # the cut: everything before it counts
     return ChainEnd(end.file, first, last, links, end.closed, after)
+
+
+def _count(text: str) -> int:
+    """A head's `links` field (0 when it is not a count: an edited record)."""
+    return int(text) if text.isdigit() else 0
 
 
 def _channel_id(stream: IO[bytes], topic: str) -> int | None:
