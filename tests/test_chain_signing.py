@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+from mcap.writer import Writer
 from synthetic import SyntheticCell, example_config
 
 from cellctl.audit.replay import replay, totals
@@ -192,3 +193,26 @@ def test_replay_with_the_public_key_names_the_links_after_the_last_signature(
     out = capsys.readouterr().out
     assert "signatures checked with key" in out
     assert f"note: {killed.name}: the last 1 links are after the last signed head" in out
+
+
+def test_an_edited_head_count_does_not_stop_a_restart(tmp_path: Path) -> None:
+    """A head whose `links` was edited into something else: the file's end is still read
+    (its count taken as 0), and the next run starts."""
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    path = logs / "cellctl-20260101T000000.000Z.mcap"
+    with open(path, "wb") as stream:
+        writer = Writer(stream)
+        writer.start()
+        writer.add_metadata(HEAD_RECORD, {"file": path.name, "first": chain.GENESIS,
+                                          "head": "ab" * 32, "links": "many", "key_id": "",
+                                          "signature": ""})
+        writer.flush()  # no finish: a file a crash ended
+    end = chain_end(path)
+    assert (end.last, end.links, end.closed) == ("ab" * 32, 0, False)
+    with Recorder(logs, metadata()) as recorder:
+        pass
+    assert recorder.path is not None
+    run = RecordingReader(recorder.path)
+    list(run)
+    assert run.metadata[0][1]["chain_previous"] == "ab" * 32
