@@ -192,7 +192,7 @@ def test_replay_with_the_public_key_names_the_links_after_the_last_signature(
     assert main(["replay", str(logs), "--public-key", str(public)]) == 0
     out = capsys.readouterr().out
     assert "signatures checked with key" in out
-    assert f"note: {killed.name}: the last 1 links are after the last signed head" in out
+    assert f"note: {killed.name}: the last link is after the last signed head" in out
 
 
 def test_an_edited_head_count_does_not_stop_a_restart(tmp_path: Path) -> None:

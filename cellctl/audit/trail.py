@@ -240,8 +240,9 @@ def _heads(t: FileTrail, key: Ed25519PublicKey | None, report: ChainReport) -> l
             (i for i, link in enumerate(t.links) if link.hash == signed[-1].get("head")),
             default=-1)
         if tail:
-            report.notes.append(f"{t.path.name}: the last {tail} links are after the last "
-                                "signed head (the file ended before the next signature)")
+            links = "the last link is" if tail == 1 else f"the last {tail} links are"
+            report.notes.append(f"{t.path.name}: {links} after the last signed head "
+                                "(the file ended before the next signature)")
     elif not signed:
         report.notes.append(f"{t.path.name}: unsigned (no head signature)")
     return problems
