@@ -230,6 +230,19 @@ def parallel_replay(log_dir: Path, cycles: int, jobs: int, files: int = 8) -> No
           f"(bare mcap read of the files: {bare:.2f} s, one process)")
 
 
+def full_replay(log_dir: Path, cycles: int) -> Path:
+    """`replay --full` (every cycle labelled and solved again) of `cycles` recorded cycles:
+    prints cycles/s (wall) and the CPU time a cycle; returns the file."""
+    path = make_cycles(log_dir, cycles)
+    t0, c0 = time.perf_counter(), time.process_time()
+    full = replay([path], full=True)
+    dt, cpu = time.perf_counter() - t0, time.process_time() - c0
+    assert full.ok, full.problems
+    print(f"replay --full: {len(full.rows) / dt:.0f} cycles/s on {len(full.rows)} cycles "
+          f"(CPU {cpu / len(full.rows) * 1e3:.2f} ms a cycle)")
+    return path
+
+
 def report_time(paths: list[Path]) -> None:
     import matplotlib
 
@@ -250,13 +263,15 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--cycles", type=int, default=10_000)
     parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
-    parser.add_argument("--only", choices=("parallel", "report"),
+    parser.add_argument("--only", choices=("parallel", "report", "full"),
                         help="only this part (the others take minutes)")
     args = parser.parse_args()
     if args.only:
         with tempfile.TemporaryDirectory() as tmp:
             if args.only == "parallel":
                 parallel_replay(Path(tmp), args.cycles, args.jobs)
+            elif args.only == "full":
+                full_replay(Path(tmp), min(1000, args.cycles))
             else:
                 report_time(expand_paths([make_cycles(Path(tmp), args.cycles).parent]))
         return
@@ -289,12 +304,7 @@ def main() -> None:
               f"{dict(result.counts)}")
         print(f"bare mcap read of the same files: {messages} messages in {bare:.2f} s; "
               f"replay / bare read = {dt / bare:.2f}")
-        sample = root / "sample"
-        small = make_cycles(sample, min(1000, args.cycles))
-        t0 = time.perf_counter()
-        full = replay([small], full=True)
-        dt = time.perf_counter() - t0
-        print(f"replay --full: {len(full.rows) / dt:.0f} cycles/s on {len(full.rows)} cycles")
+        small = full_replay(root / "sample", min(1000, args.cycles))
         chain_us, signed_us, sha_us, messages = chain_cost(small, root / "key.pem")
         print(f"hash chain on the writer: {chain_us:.1f} us a cycle ({messages} messages; "
               f"SHA-256 alone over their bytes {sha_us:.1f} us), {signed_us:.1f} us with one "

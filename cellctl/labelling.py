@@ -176,31 +176,40 @@ class Body:
     #: the largest distance of a marker from the model origin (mm)
     radius: float
 
-    @functools.cached_property
-    def distances(self) -> FloatArray:
-        """The model's pairwise distances (M, M)."""
-        return _distances(self.model)
-
-    @property
-    def min_cos_tilt(self) -> float:
-        return math.cos(math.radians(self.max_tilt_deg))
+    #: the model's pairwise distances (M, M)
+    distances: FloatArray
+    min_cos_tilt: float
 
     @classmethod
     def of(cls, model: MarkerModel, cfg: SolverConfig, tolerance_mm: float = 0.0,
            area: Region | None = None) -> Body:  # fmt: skip
         """`tolerance_mm`: the casting tolerance (0 for the rod); `area`: where the body's
         origin must lie (None: anywhere)."""
-        # a few markers: plain floats are cheaper than numpy's call overhead here
-        coords = list(model.markers.values())
-        n = len(coords)
-        pairs = [math.dist(coords[i], coords[j]) for i in range(n) for j in range(i + 1, n)]
-        norm = math.hypot(*cfg.up_axis)
-        return cls(model.labels, np.array(coords, dtype=float),
-                   cfg.labelling_tolerance(tolerance_mm),
-                   rms_limit(n, cfg.marker_sigma, tolerance_mm),
-                   np.array([v / norm for v in cfg.up_axis]), cfg.max_tilt_deg,
-                   cfg.collinear_ratio, area, np.array(pairs),
-                   max(math.hypot(*c) for c in coords))  # fmt: skip
+        body = _body(tuple(model.markers.items()), cfg.labelling_tolerance(tolerance_mm),
+                     rms_limit(len(model.markers), cfg.marker_sigma, tolerance_mm),
+                     cfg.up_axis, cfg.max_tilt_deg, cfg.collinear_ratio)  # fmt: skip
+        return body if area is None else replace(body, area=area)
+
+
+@functools.lru_cache(maxsize=256)
+def _body(markers: tuple[tuple[str, tuple[float, float, float]], ...], tol: float,
+          limit: float, up_axis: tuple[float, float, float], max_tilt_deg: float,
+          collinear_ratio: float) -> Body:  # fmt: skip
+    """A Body without a work area, remembered: a cell solves the same few bodies every
+    cycle, and the arrays are never written (Body is frozen, its arrays read only)."""
+    labels = tuple(k for k, _ in markers)
+    coords = [c for _, c in markers]
+    n = len(coords)
+    model = np.array(coords, dtype=float)
+    distances = _distances(model)
+    pairs = distances[_pairs(n)]
+    norm = math.hypot(*up_axis)
+    up = np.array([v / norm for v in up_axis])
+    for array in (model, distances, pairs, up):
+        array.flags.writeable = False
+    return Body(labels, model, tol, limit, up, max_tilt_deg, collinear_ratio, None, pairs,
+                max(math.hypot(*c) for c in coords), distances,
+                math.cos(math.radians(max_tilt_deg)))  # fmt: skip
 
 
 @functools.cache

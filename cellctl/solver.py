@@ -115,20 +115,26 @@ def tool_target(recipe: Recipe, tool: ToolConfig) -> Transform:
     # T_VP* = [Rz(yaw), (ox, oy, H)] and T_RP^-1 = [I, (0, 0, hp + hf)]; Rz keeps z, so
     # the product is [Rz(yaw), (ox, oy, H + hp + hf)] (a test pins it to the composition)
     lift = recipe.height + recipe.plate_thickness + tool.flange_thickness
-    return Transform(rot_z(math.radians(recipe.yaw_deg)),
-                     np.array([recipe.offset_x, recipe.offset_y, lift]))  # fmt: skip
+    return _tool_target(recipe.yaw_deg, recipe.offset_x, recipe.offset_y, lift)
+
+
+@functools.lru_cache(maxsize=256)
+def _tool_target(yaw_deg: float, offset_x: float, offset_y: float, lift: float) -> Transform:
+    """Remembered: a Transform is immutable, and a cell has a few recipes."""
+    return Transform(rot_z(math.radians(yaw_deg)), np.array([offset_x, offset_y, lift]))
 
 
 def check_limits(motion: Transform, limits: Limits) -> None:
     """Raise OutOfLimits naming the first soft limit the motion T_R0R* leaves."""
+    translation = motion.translation.tolist()
     for axis, value, (lo, hi) in zip(
-        "xyz", motion.translation, (limits.x, limits.y, limits.z), strict=True
+        "xyz", translation, (limits.x, limits.y, limits.z), strict=True
     ):
         if not lo <= value <= hi:
             raise OutOfLimits(
                 f"motion {axis} = {value:.1f} mm is outside limits.{axis} [{lo}, {hi}]"
             )
-    dist = float(np.linalg.norm(motion.translation))
+    dist = math.hypot(*translation)
     if not dist <= limits.max_translation:
         raise OutOfLimits(
             f"motion translation {dist:.1f} mm exceeds limits.max_translation "
@@ -185,11 +191,12 @@ def _registered(avg: Averaged, body: Body, cfg: SolverConfig) -> Measurement:
     if order is not None:
         pose, in_roles = register(body.model[order], avg.points[order], cfg.method)
         residuals[order] = in_roles
+    values = residuals.tolist()
     return Measurement(
         pose=pose,
         labels=labels,
-        residuals_mm=dict(zip(labels, residuals.tolist(), strict=True)),
-        rms_mm=float(np.sqrt(np.mean(residuals**2))),
+        residuals_mm=dict(zip(labels, values, strict=True)),
+        rms_mm=math.sqrt(sum(v * v for v in values) / len(values)),
         used=avg.used,
         frames_total=avg.frames_total,
         mean_markers={

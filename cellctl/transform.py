@@ -25,12 +25,12 @@ from cellctl.transform_batch import (
     FloatArray,
     matrices_from_oat,
     matrices_from_rpy,
-    oat_angles,
-    rotation_angles_deg,
+    oat_angles_one,
+    rotation_angle_one_deg,
     rotations_x,
     rotations_y,
     rotations_z,
-    rpy_angles,
+    rpy_angles_one,
 )
 
 
@@ -73,7 +73,7 @@ def rot_z(angle_rad: float) -> FloatArray:
 
 def rotation_angle_deg(rotation: ArrayLike) -> float:
     """Angle of one rotation matrix in degrees, [0, 180]."""
-    return float(rotation_angles_deg(rotation))
+    return rotation_angle_one_deg(rotation)
 
 
 @dataclass(frozen=True, eq=False)
@@ -142,15 +142,13 @@ class Transform:
 
     def to_oat(self) -> Oat:
         """As Kawasaki `TRANS(x, y, z, o, a, t)`; A in [0, 180], O and T in (-180, 180]."""
-        o, a, t = (float(v) for v in oat_angles(self.rotation))
-        x, y, z = (float(v) for v in self.translation)
-        return Oat(x, y, z, o, a, t)
+        x, y, z = self.translation.tolist()
+        return Oat(x, y, z, *oat_angles_one(self.rotation))
 
     def to_rpy(self) -> Rpy:
         """As roll-pitch-yaw ZYX; pitch in [-90, 90], roll and yaw in (-180, 180]."""
-        roll, pitch, yaw = (float(v) for v in rpy_angles(self.rotation))
-        x, y, z = (float(v) for v in self.translation)
-        return Rpy(x, y, z, roll, pitch, yaw)
+        x, y, z = self.translation.tolist()
+        return Rpy(x, y, z, *rpy_angles_one(self.rotation))
 
     def rotation_angle_deg(self) -> float:
         return rotation_angle_deg(self.rotation)

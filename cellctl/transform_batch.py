@@ -17,6 +17,10 @@ Conventions (docs/solver.md): active rotations, right-handed frames,
 
 from __future__ import annotations
 
+import math
+from collections.abc import Callable
+from typing import Any
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -70,6 +74,59 @@ def matrices_from_rpy(rpy_deg: ArrayLike) -> FloatArray:
     return rotations_z(yaw) @ rotations_y(pitch) @ rotations_x(roll)
 
 
+class _Floats:
+    """The few numpy functions the extractions use, on Python floats (`math`): one pose
+    without numpy's per-call overhead, through the same formulas as a batch."""
+
+    hypot = staticmethod(math.hypot)
+    arctan2 = staticmethod(math.atan2)
+    cos = staticmethod(math.cos)
+    sin = staticmethod(math.sin)
+    sqrt = staticmethod(math.sqrt)
+
+    @staticmethod
+    def where(condition: bool, a: float, b: float) -> float:
+        return a if condition else b
+
+
+#: `r(i, j)`: element (i, j) of the rotation(s), an array (...) or a float
+Element = Callable[[int, int], Any]
+
+
+def _batch(rotation: ArrayLike) -> Element:
+    r = np.asarray(rotation, dtype=float)
+    return lambda i, j: r[..., i, j]
+
+
+def _one(rotation: ArrayLike) -> Element:
+    rows = np.asarray(rotation, dtype=float).reshape(3, 3).tolist()
+    return lambda i, j: rows[i][j]
+
+
+def _oat(r: Element, xp: Any) -> tuple[Any, Any, Any]:
+    sin_a = xp.hypot(r(0, 2), r(1, 2))
+    a = xp.arctan2(sin_a, r(2, 2))
+    o = xp.where(sin_a < SINGULAR_EPS, 0.0, xp.arctan2(r(1, 2), r(0, 2)))
+    co, so = xp.cos(o), xp.sin(o)
+    t = xp.arctan2(co * r(1, 0) - so * r(0, 0), co * r(1, 1) - so * r(0, 1))
+    return o, a, t
+
+
+def _rpy(r: Element, xp: Any) -> tuple[Any, Any, Any]:
+    cos_pitch = xp.hypot(r(0, 0), r(1, 0))
+    pitch = xp.arctan2(-r(2, 0), cos_pitch)
+    roll = xp.where(cos_pitch < SINGULAR_EPS, 0.0, xp.arctan2(r(2, 1), r(2, 2)))
+    cr, sr = xp.cos(roll), xp.sin(roll)
+    yaw = xp.arctan2(sr * r(0, 2) - cr * r(0, 1), cr * r(1, 1) - sr * r(1, 2))
+    return roll, pitch, yaw
+
+
+def _angle(r: Element, xp: Any) -> Any:
+    axis_sin = xp.sqrt((r(2, 1) - r(1, 2)) ** 2 + (r(0, 2) - r(2, 0)) ** 2
+                       + (r(1, 0) - r(0, 1)) ** 2)  # fmt: skip
+    return xp.arctan2(axis_sin, r(0, 0) + r(1, 1) + r(2, 2) - 1.0)
+
+
 def oat_angles(rotation: ArrayLike) -> FloatArray:
     """Kawasaki (O, A, T) in degrees of rotations (..., 3, 3), shape (..., 3).
 
@@ -79,13 +136,13 @@ def oat_angles(rotation: ArrayLike) -> FloatArray:
     rounding error even there. At `sin A < SINGULAR_EPS` only O +- T is defined and
     O is set to 0.
     """
-    r = np.asarray(rotation, dtype=float)
-    sin_a = np.hypot(r[..., 0, 2], r[..., 1, 2])
-    a = np.arctan2(sin_a, r[..., 2, 2])
-    o = np.where(sin_a < SINGULAR_EPS, 0.0, np.arctan2(r[..., 1, 2], r[..., 0, 2]))
-    co, so = np.cos(o), np.sin(o)
-    t = np.arctan2(co * r[..., 1, 0] - so * r[..., 0, 0], co * r[..., 1, 1] - so * r[..., 0, 1])
-    return np.degrees(np.stack([o, a, t], axis=-1))
+    return np.degrees(np.stack(_oat(_batch(rotation), np), axis=-1))
+
+
+def oat_angles_one(rotation: ArrayLike) -> tuple[float, float, float]:
+    """`oat_angles` of one rotation (3, 3), as floats (the same formulas, on floats)."""
+    o, a, t = _oat(_one(rotation), _Floats)
+    return math.degrees(o), math.degrees(a), math.degrees(t)
 
 
 def rpy_angles(rotation: ArrayLike) -> FloatArray:
@@ -96,13 +153,13 @@ def rpy_angles(rotation: ArrayLike) -> FloatArray:
     `(-sin yaw, cos yaw, 0)` for every pitch (exact at pitch +-90 too). At
     `cos pitch < SINGULAR_EPS` roll is set to 0.
     """
-    r = np.asarray(rotation, dtype=float)
-    cos_pitch = np.hypot(r[..., 0, 0], r[..., 1, 0])
-    pitch = np.arctan2(-r[..., 2, 0], cos_pitch)
-    roll = np.where(cos_pitch < SINGULAR_EPS, 0.0, np.arctan2(r[..., 2, 1], r[..., 2, 2]))
-    cr, sr = np.cos(roll), np.sin(roll)
-    yaw = np.arctan2(sr * r[..., 0, 2] - cr * r[..., 0, 1], cr * r[..., 1, 1] - sr * r[..., 1, 2])
-    return np.degrees(np.stack([roll, pitch, yaw], axis=-1))
+    return np.degrees(np.stack(_rpy(_batch(rotation), np), axis=-1))
+
+
+def rpy_angles_one(rotation: ArrayLike) -> tuple[float, float, float]:
+    """`rpy_angles` of one rotation (3, 3), as floats (the same formulas, on floats)."""
+    roll, pitch, yaw = _rpy(_one(rotation), _Floats)
+    return math.degrees(roll), math.degrees(pitch), math.degrees(yaw)
 
 
 def rotation_angles_deg(rotation: ArrayLike) -> FloatArray:
@@ -111,11 +168,9 @@ def rotation_angles_deg(rotation: ArrayLike) -> FloatArray:
     From the axis sine and the trace with atan2, so accurate near 0 and 180 (acos of
     the trace is not). No singularity; the axis is not returned.
     """
-    r = np.asarray(rotation, dtype=float)
-    axis_sin = np.sqrt(
-        (r[..., 2, 1] - r[..., 1, 2]) ** 2
-        + (r[..., 0, 2] - r[..., 2, 0]) ** 2
-        + (r[..., 1, 0] - r[..., 0, 1]) ** 2
-    )
-    trace = r[..., 0, 0] + r[..., 1, 1] + r[..., 2, 2]
-    return np.asarray(np.degrees(np.arctan2(axis_sin, trace - 1.0)))
+    return np.asarray(np.degrees(_angle(_batch(rotation), np)))
+
+
+def rotation_angle_one_deg(rotation: ArrayLike) -> float:
+    """`rotation_angles_deg` of one rotation (3, 3), as a float."""
+    return math.degrees(_angle(_one(rotation), _Floats))
