@@ -39,7 +39,8 @@ from cellctl.solver import (
     solve_cycle,
     tool_target,
 )
-from cellctl.transform import Transform, rotation_angles_deg, rotation_vectors
+from cellctl.transform import Transform, rotation_vectors
+from cellctl.transform_batch import rotation_angles_deg
 
 #: false-alarm probability of one drift look at the alarm level (issue 12: < 1e-5)
 DRIFT_FALSE_ALARM = 1e-5
