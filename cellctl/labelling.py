@@ -288,9 +288,9 @@ def _as_points(frame: ArrayLike) -> FloatArray:
         raise MarkersInvalid(f"points must be a list of [x, y, z], got shape {pts.shape}")
     if len(pts) > MAX_POINTS:
         raise MarkersInvalid(f"{len(pts)} points in one frame, more than {MAX_POINTS}")
-    bad = np.flatnonzero(~np.isfinite(pts).all(axis=1))
-    if bad.size:
-        raise MarkersInvalid(f"point {int(bad[0])} has a non-finite coordinate {pts[bad[0]]}")
+    if not np.isfinite(pts.sum()):
+        bad = int(np.flatnonzero(~np.isfinite(pts).all(axis=1))[0])
+        raise MarkersInvalid(f"point {bad} has a non-finite coordinate {pts[bad]}")
     return pts
 
 
@@ -485,30 +485,33 @@ def fit_checked(points: ArrayLike, body: Body) -> tuple[FloatArray, FloatArray, 
     return rot[0], trans[0], res[0], problems[0]
 
 
-def _decide(
-    frame: _Frame,
-    body: Body,
-    poses: tuple[FloatArray, FloatArray, FloatArray],
-    problems: Sequence[str | None],
-) -> Labelled:
-    """Pick the one surviving candidate of a frame, or say why there is none or several."""
-    rot, _, res = poses
-    alive = [i for i, p in enumerate(problems) if p is None]
+def _decide(frame: _Frame, body: Body, fit: tuple[FloatArray, FloatArray, FloatArray, _Problems],
+            rows: list[int]) -> Labelled:  # fmt: skip
+    """Pick the one surviving candidate of a frame, or say why there is none or several.
+
+    `fit` is a batch of fits, `rows` the rows of this frame's candidates in it (in order);
+    a refusal is worded only when it is the frame's answer.
+    """
+    rot, trans, res, problems = fit
+    passed = problems.passed[rows].tolist()
+    alive = [i for i, ok in enumerate(passed) if ok]
     if not alive:
-        rms = np.nan_to_num(np.mean(res**2, axis=-1), nan=np.inf)
-        raise MarkersInvalid(f"no labelling passes the checks: {problems[int(np.argmin(rms))]}")
-    sq = (res * res).sum(axis=-1).tolist()
-    order = sorted(alive, key=lambda i: sq[i])
-    chosen = order[0]
-    if len(order) > 1:
-        _check_one_pose(frame, body, order, poses)
+        rms = np.nan_to_num(np.mean(res[rows] ** 2, axis=-1), nan=np.inf)
+        reason = problems[rows[int(np.argmin(rms))]]
+        raise MarkersInvalid(f"no labelling passes the checks: {reason}")
+    chosen = alive[0]
+    if len(alive) > 1:
+        sq = (res[rows] ** 2).sum(axis=-1).tolist()
+        order = sorted(alive, key=lambda i: sq[i])
+        chosen = order[0]
+        _check_one_pose(frame, body, order, (rot[rows], trans[rows], res[rows]))
     idx = frame.candidates[chosen]
     return Labelled(
         labels=body.labels,
         points=frame.points[list(idx)],
         indices=idx,
-        rotation=rot[chosen],
-        residuals=res[chosen],
+        rotation=rot[rows[chosen]],
+        residuals=res[rows[chosen]],
         strays=len(frame.points) - len(body.labels),
     )
 
@@ -553,17 +556,17 @@ def _label_full(frames: Sequence[ArrayLike], body: Body) -> list[Labelled | Mark
         off + np.asarray(c) for w, off in zip(work, offsets, strict=False) for c in w.candidates
     ]
     measured = pool[np.array(index, dtype=int).reshape(-1, len(body.labels))]
-    rot, trans, res, problems = _fit(body, measured)
+    fit = _fit(body, measured)
     out: list[Labelled | MarkersInvalid] = []
     start = 0
     for w in work:
         if w.error is not None:
             out.append(w.error)
             continue
-        sl = slice(start, start + len(w.candidates))
-        start = sl.stop
+        rows = list(range(start, start + len(w.candidates)))
+        start += len(w.candidates)
         try:
-            out.append(_decide(w, body, (rot[sl], trans[sl], res[sl]), problems[sl]))
+            out.append(_decide(w, body, fit, rows))
         except MarkersInvalid as err:
             out.append(err)
     return out
@@ -670,6 +673,8 @@ class _Window:
 
     def open(self) -> list[int]:
         """Frames neither labelled nor refused yet."""
+        if self.labelled.all():
+            return []
         return [k for k in np.flatnonzero(~self.labelled).tolist() if k not in self.failures]
 
     def put(self, k: int, outcome: Labelled | MarkersInvalid) -> None:
@@ -715,10 +720,13 @@ def label_body(frames: Sequence[ArrayLike], body: Body) -> Averaged:
     if rest:
         for k, o in zip(rest, _label_full([frames[k] for k in rest], body), strict=True):
             window.put(k, o)
-    avg = _average(window, body, min_good_frames(total))
-    if avg.used != included:
+    points, used, rejected, consumed = _average(window, body, min_good_frames(total))
+    if used != included:
         fit = None  # the mean fitted is not of the frames used
-    return replace(avg, leftovers=_leftovers(frames, stacked, avg), fit=fit)
+    second = tuple(sorted(window.second_bodies))
+    return Averaged(body.labels, points, used, total, rejected, consumed,
+                    _leftovers(frames, stacked, used, window.indices, second), fit,
+                    second)  # fmt: skip
 
 
 def _carried(reference: FloatArray, stacked: tuple[FloatArray, BoolArray],
@@ -775,13 +783,11 @@ def _carry_from_first(frames: Sequence[ArrayLike], stacked: tuple[FloatArray, Bo
     rows = np.concatenate([first.points[np.array(others, dtype=np.intp).reshape(-1, len(base))]
                            if others else np.zeros((0, len(base), 3)),
                            carried, _mean(carried[ok])[None]])  # fmt: skip
-    rot, trans, res, problems = _fit(body, rows)
+    fit = rot, trans, res, problems = _fit(body, rows)
     at = len(others)  # frame 0's row of the base labelling
-    starts = [*range(at), at]
     try:
-        reference = _decide(_Frame(first.points, [*others, base]), body,
-                            (rot[starts], trans[starts], res[starts]),
-                            [problems[i] for i in starts])  # fmt: skip
+        reference = _decide(_Frame(first.points, [*others, base]), body, fit,
+                            [*range(at), at])  # fmt: skip
     except MarkersInvalid:
         return None, ()
     if reference.indices != base:
@@ -795,7 +801,10 @@ def _carry_from_first(frames: Sequence[ArrayLike], stacked: tuple[FloatArray, Bo
     return (rot[end], trans[end], res[end], problems[end]), tuple(np.flatnonzero(ok).tolist())
 
 
-def _average(window: _Window, body: Body, need: int) -> Averaged:
+def _average(window: _Window, body: Body, need: int) -> tuple[
+        FloatArray, tuple[int, ...], tuple[RejectedFrame, ...], tuple[tuple[int, ...], ...]]:
+    """The mean of the frames that agree: `(points, used, rejected, consumed)` as in
+    `Averaged`; raises MarkersInvalid when too few label or agree."""
     total = len(window.labelled)
     failures = [RejectedFrame(k, r) for k, r in sorted(window.failures.items())]
     good = np.flatnonzero(window.labelled)
@@ -824,24 +833,18 @@ def _average(window: _Window, body: Body, need: int) -> Averaged:
     consumed: list[tuple[int, ...]] = [()] * total
     for k, idx in zip(used, window.indices[used].tolist(), strict=True):
         consumed[k] = tuple(idx)
-    return Averaged(
-        labels=body.labels,
-        points=_mean(pts[agree]),
-        used=tuple(used),
-        frames_total=total,
-        rejected=tuple(rejected),
-        consumed=tuple(consumed),
-        second_bodies=tuple(sorted(window.second_bodies)),
-    )
+    return _mean(pts[agree]), tuple(used), tuple(rejected), tuple(consumed)
 
 
 # --- what is left: a second copy of the body? -------------------------------------------
 
 
 def _leftovers(frames: Sequence[ArrayLike], stacked: tuple[FloatArray, BoolArray] | None,
-               avg: Averaged) -> Leftovers:  # fmt: skip
-    """What is left of the frames `avg` used once its points are taken out."""
-    used = list(avg.used)
+               frames_used: tuple[int, ...], indices: IntArray,
+               second_bodies: tuple[int, ...]) -> Leftovers:  # fmt: skip
+    """What is left of the frames used once the body's points (`indices` (K, M) of each
+    frame) are taken out."""
+    used = list(frames_used)
     if stacked is not None:
         cloud = stacked[0][used]  # a copy (NaN padding)
     else:  # frames of different forms: the used ones are valid (N, 3) point lists
@@ -849,10 +852,8 @@ def _leftovers(frames: Sequence[ArrayLike], stacked: tuple[FloatArray, BoolArray
         cloud = np.full((len(parts), max(len(p) for p in parts), 3), np.nan)
         for row, p in enumerate(parts):
             cloud[row, : len(p)] = p
-    rows = [r for r, k in enumerate(used) for _ in avg.consumed[k]]
-    cols = [i for k in used for i in avg.consumed[k]]
-    cloud[rows, cols] = np.nan
-    return Leftovers(avg.used, cloud, avg.second_bodies)
+    cloud[np.arange(len(used))[:, None], indices[used]] = np.nan
+    return Leftovers(frames_used, cloud, second_bodies)
 
 
 def _whole_copy(points: FloatArray, body: Body) -> str | None:
