@@ -23,8 +23,8 @@ from numpy.typing import ArrayLike
 
 from cellctl.transform_batch import (
     FloatArray,
-    matrices_from_oat,
     matrices_from_rpy,
+    matrix_from_oat_one,
     oat_angles_one,
     rotation_angle_one_deg,
     rotations_x,
@@ -108,7 +108,7 @@ class Transform:
     @classmethod
     def from_oat(cls, x: float, y: float, z: float, o: float, a: float, t: float) -> Transform:
         """From Kawasaki `TRANS(x, y, z, o, a, t)` (mm, degrees)."""
-        return cls(matrices_from_oat((o, a, t)), np.array([x, y, z], dtype=float))
+        return cls(matrix_from_oat_one(o, a, t), np.array([x, y, z], dtype=float))
 
     @classmethod
     def from_rpy(

@@ -59,13 +59,26 @@ def rotations_z(angle_rad: ArrayLike) -> FloatArray:
     return _about(angle_rad, 2)
 
 
+def _zyz(o: Any, a: Any, t: Any, xp: Any) -> tuple[tuple[Any, Any, Any], ...]:
+    """The rows of `Rz(o) Ry(a) Rz(t)`, angles in radians, multiplied out."""
+    co, so, ca, sa, ct, st = xp.cos(o), xp.sin(o), xp.cos(a), xp.sin(a), xp.cos(t), xp.sin(t)
+    return ((co * ca * ct - so * st, -co * ca * st - so * ct, co * sa),
+            (so * ca * ct + co * st, -so * ca * st + co * ct, so * sa),
+            (-sa * ct, sa * st, ca))  # fmt: skip
+
+
 def matrices_from_oat(oat_deg: ArrayLike) -> FloatArray:
     """Kawasaki (O, A, T) in degrees (..., 3) -> `Rz(O) Ry(A) Rz(T)` (..., 3, 3).
 
     Defined everywhere (the singularity is only in the inverse, `oat_angles`).
     """
     o, a, t = np.moveaxis(np.radians(np.asarray(oat_deg, dtype=float)), -1, 0)
-    return rotations_z(o) @ rotations_y(a) @ rotations_z(t)
+    return np.stack([np.stack(row, axis=-1) for row in _zyz(o, a, t, np)], axis=-2)
+
+
+def matrix_from_oat_one(o_deg: float, a_deg: float, t_deg: float) -> FloatArray:
+    """`matrices_from_oat` of one (O, A, T), shape (3, 3) (the same formula, on floats)."""
+    return np.array(_zyz(math.radians(o_deg), math.radians(a_deg), math.radians(t_deg), _Floats))
 
 
 def matrices_from_rpy(rpy_deg: ArrayLike) -> FloatArray:

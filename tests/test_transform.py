@@ -12,12 +12,16 @@ from cellctl.transform import Transform, rot_x, rot_y, rot_z
 from cellctl.transform_batch import (
     matrices_from_oat,
     matrices_from_rpy,
+    matrix_from_oat_one,
     oat_angles,
+    oat_angles_one,
+    rotation_angle_one_deg,
     rotation_angles_deg,
     rotations_x,
     rotations_y,
     rotations_z,
     rpy_angles,
+    rpy_angles_one,
 )
 
 #: per test, not a global profile: other test files keep their own settings
@@ -170,3 +174,24 @@ def test_batched_matrices_are_the_independent_products(
                                    atol=1e-12)  # fmt: skip
     # a leading shape of more than one axis is kept
     assert matrices_from_oat(angles.reshape(1, -1, 3)).shape == (1, len(triples), 3, 3)
+
+
+@EXAMPLES
+@given(st.lists(st.tuples(angle, tilt_a, angle), min_size=1, max_size=8))
+def test_one_pose_extractions_are_the_batch_formulas_on_floats(
+    triples: list[tuple[float, float, float]],
+) -> None:
+    """The float path of one pose (Transform's to_oat, to_rpy, rotation angle, from_oat) gives
+    what the batch gives for that pose, on and next to the singularities too."""
+    angles = np.array(triples)
+    rotations = matrices_from_oat(angles)
+    for k, (o, a, t) in enumerate(triples):
+        np.testing.assert_allclose(matrix_from_oat_one(o, a, t), rotations[k], atol=1e-15)
+    for one, batch in ((oat_angles_one, oat_angles), (rpy_angles_one, rpy_angles)):
+        found = batch(rotations)
+        for k, r in enumerate(rotations):
+            assert all(isinstance(v, float) for v in one(r))
+            np.testing.assert_allclose(one(r), found[k], rtol=0, atol=1e-12)
+    angles_deg = rotation_angles_deg(rotations)
+    for k, r in enumerate(rotations):
+        assert abs(rotation_angle_one_deg(r) - angles_deg[k]) <= 1e-12
