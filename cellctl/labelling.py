@@ -179,6 +179,8 @@ class Body:
     #: the model's pairwise distances (M, M)
     distances: FloatArray
     min_cos_tilt: float
+    #: `up` times the sign of the z of the first three markers' normal in the model
+    up_facing: tuple[float, float, float]
 
     @classmethod
     def of(cls, model: MarkerModel, cfg: SolverConfig, tolerance_mm: float = 0.0,
@@ -207,9 +209,13 @@ def _body(markers: tuple[tuple[str, tuple[float, float, float]], ...], tol: floa
     up = np.array([v / norm for v in up_axis])
     for array in (model, distances, pairs, up):
         array.flags.writeable = False
+    (x0, y0, _), (x1, y1, _), (x2, y2, _) = coords[:3]
+    facing = math.copysign(1.0, (x1 - x0) * (y2 - y0) - (y1 - y0) * (x2 - x0))
     return Body(labels, model, tol, limit, up, max_tilt_deg, collinear_ratio, None, pairs,
                 max(math.hypot(*c) for c in coords), distances,
-                math.cos(math.radians(max_tilt_deg)))  # fmt: skip
+                math.cos(math.radians(max_tilt_deg)),
+                (facing * up_axis[0] / norm, facing * up_axis[1] / norm,
+                 facing * up_axis[2] / norm))  # fmt: skip
 
 
 @functools.cache
@@ -733,7 +739,7 @@ def _carried(reference: FloatArray, stacked: tuple[FloatArray, BoolArray],
              body: Body) -> tuple[IntArray, BoolArray, FloatArray]:  # fmt: skip
     """Carry: point index per marker (K, M), whether it holds (K,), the points (K, M, 3)."""
     cloud, real = stacked
-    far = np.where(real[..., None], cloud, np.inf)  # padding never matches
+    far = cloud if real.all() else np.where(real[..., None], cloud, np.inf)  # padding: no match
     nearest, ok = _carry(reference, far, body)
     return nearest, ok, far[np.arange(len(far))[:, None], nearest]
 
@@ -748,17 +754,14 @@ def _carry_labels(reference: FloatArray, stacked: tuple[FloatArray, BoolArray], 
     window.labelled |= passed
 
 
-def _up_score(points: FloatArray, candidate: tuple[int, ...], body: Body) -> float:
+def _up_score(points: list[list[float]], candidate: tuple[int, ...], body: Body) -> float:
     """How far up the body's z would point with this labelling, from its first three
     markers' normal (a cheap guess to put the likely winner first; the fit decides)."""
-    q0, q1, q2 = (points[i].tolist() for i in candidate[:3])
-    m0, m1, m2 = (body.model[i].tolist() for i in range(3))
+    q0, q1, q2 = (points[i] for i in candidate[:3])
     a, b = [q1[k] - q0[k] for k in range(3)], [q2[k] - q0[k] for k in range(3)]
-    c, d = [m1[k] - m0[k] for k in range(3)], [m2[k] - m0[k] for k in range(3)]
     n = (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
-    model_z = c[0] * d[1] - c[1] * d[0]  # the model normal's z component
-    up = body.up.tolist()
-    return math.copysign(1.0, model_z) * (n[0] * up[0] + n[1] * up[1] + n[2] * up[2])
+    up = body.up_facing
+    return n[0] * up[0] + n[1] * up[1] + n[2] * up[2]
 
 
 def _carry_from_first(frames: Sequence[ArrayLike], stacked: tuple[FloatArray, BoolArray],
@@ -774,7 +777,8 @@ def _carry_from_first(frames: Sequence[ArrayLike], stacked: tuple[FloatArray, Bo
     first = _prepare(frames[0], body, body.distances)
     if first.error is not None or not first.candidates:
         return None, ()
-    candidates = sorted(first.candidates, key=lambda c: -_up_score(first.points, c, body))
+    listed = first.points.tolist()
+    candidates = sorted(first.candidates, key=lambda c: -_up_score(listed, c, body))
     base, others = candidates[0], candidates[1:]
     nearest, ok, carried = _carried(first.points[list(base)], stacked, body)
     if not ok[0]:

@@ -588,8 +588,9 @@ def motions_batch(
     t0 = np.asarray(translation_CR0, dtype=float)
     r_cv = np.asarray(rotation_CV, dtype=float)
     t_cv = np.asarray(translation_CV, dtype=float)
-    rotation = np.swapaxes(r0, -1, -2) @ r_cv @ T_VR.rotation
-    translation = np.einsum("...ji,...j->...i", r0, r_cv @ T_VR.translation + t_cv - t0)
+    r0_t = np.swapaxes(r0, -1, -2)
+    rotation = r0_t @ r_cv @ T_VR.rotation
+    translation = (r0_t @ (r_cv @ T_VR.translation + t_cv - t0)[..., None])[..., 0]
     return rotation, translation
 
 
