@@ -648,13 +648,14 @@ def _carry(reference: FloatArray, cloud: FloatArray,
            body: Body) -> tuple[IntArray, BoolArray]:  # fmt: skip
     """Labels of a reference frame carried to every frame by nearest neighbour.
 
-    `cloud` is (K, N, 3), padded with inf. Returns per frame the point index of each
-    marker (K, M) and whether the carry holds (K,): each marker's nearest point is
+    `cloud` is (..., K, N, 3), padded with inf, `reference` (..., M, 3). Returns per frame
+    the point index of each marker (..., K, M) and whether the carry holds (..., K):
+    each marker's nearest point is
     within tol of the reference, and no other point is within 3 tol of it (a ghost
     within 2 tol of the ball itself would be; the full labelling then decides).
     """
-    diff = cloud[:, None, :, :] - reference[None, :, None, :]
-    d2 = np.einsum("kmnj,kmnj->kmn", diff, diff)
+    diff = cloud[..., :, None, :, :] - reference[..., None, :, None, :]
+    d2 = np.einsum("...j,...j->...", diff, diff)
     nearest = d2.argmin(axis=-1)
     within = d2.min(axis=-1) <= body.tol**2
     crowded = (d2 < (3.0 * GHOST_TOLERANCES / 2.0 * body.tol) ** 2).sum(axis=-1) > 1
@@ -705,23 +706,50 @@ def label_body(frames: Sequence[ArrayLike], body: Body) -> Averaged:
     MarkersInvalid. `Averaged.consumed` says which points of each frame are the body,
     `Averaged.leftovers` what is left.
     """
+    found = label_bodies([frames], body)[0]
+    if isinstance(found, MarkersInvalid):
+        raise found
+    return found
+
+
+def label_bodies(windows: Sequence[Sequence[ArrayLike]],
+                 body: Body) -> list[Averaged | MarkersInvalid]:  # fmt: skip
+    """`label_body` of each window (its result or its refusal), the same answers; the
+    windows of one shape share the carry's arrays and one batched fit (replay --full)."""
+    stacks = [_stacked(frames) if len(frames) else None for frames in windows]
+    shapes: dict[tuple[int, ...], list[tuple[int, tuple[FloatArray, BoolArray]]]] = {}
+    for i, stacked in enumerate(stacks):
+        if stacked is not None:
+            shapes.setdefault(stacked[0].shape, []).append((i, stacked))
+    carried: dict[int, tuple[_Window, Fit | None, tuple[int, ...]]] = {}
+    for group in shapes.values():
+        found = _carry_from_first([windows[i] for i, _ in group], [st for _, st in group], body)
+        carried.update(zip((i for i, _ in group), found, strict=True))
+    out: list[Averaged | MarkersInvalid] = []
+    for i, frames in enumerate(windows):
+        try:
+            out.append(_label_window(frames, stacks[i], body, carried.get(i)))
+        except MarkersInvalid as err:
+            out.append(err)
+    return out
+
+
+def _label_window(frames: Sequence[ArrayLike], stacked: tuple[FloatArray, BoolArray] | None,
+                  body: Body,
+                  first: tuple[_Window, Fit | None, tuple[int, ...]] | None) -> Averaged:
+    """`label_body` of one window, given what the carry from frame 0 made of it (`first`)."""
     total = len(frames)
     if total == 0:
         raise MarkersInvalid("no marker frames to measure")
-    stacked = _stacked(frames)
-    window = _Window.empty(total, len(body.labels))
-    fit: Fit | None = None
-    included: tuple[int, ...] = ()
-    if stacked is not None:
-        fit, included = _carry_from_first(frames, stacked, body, window)
-        if fit is None:  # the first frames need the full tree
-            window = _Window.empty(total, len(body.labels))
-            for k in range(total):
-                first = _label_full([frames[k]], body)[0]
-                window.put(k, first)
-                if isinstance(first, Labelled):
-                    _carry_labels(first.points, stacked, body, window)
-                    break
+    window, fit, included = first or (_Window.empty(total, len(body.labels)), None, ())
+    if stacked is not None and fit is None:  # the first frames need the full tree
+        window = _Window.empty(total, len(body.labels))
+        for k in range(total):
+            labelled = _label_full([frames[k]], body)[0]
+            window.put(k, labelled)
+            if isinstance(labelled, Labelled):
+                _carry_labels(labelled.points, stacked, body, window)
+                break
     rest = window.open()
     if rest:
         for k, o in zip(rest, _label_full([frames[k] for k in rest], body), strict=True):
@@ -737,11 +765,12 @@ def label_body(frames: Sequence[ArrayLike], body: Body) -> Averaged:
 
 def _carried(reference: FloatArray, stacked: tuple[FloatArray, BoolArray],
              body: Body) -> tuple[IntArray, BoolArray, FloatArray]:  # fmt: skip
-    """Carry: point index per marker (K, M), whether it holds (K,), the points (K, M, 3)."""
+    """Carry (`reference` (..., M, 3) into windows (..., K, N, 3)): point index per marker
+    (..., K, M), whether it holds (..., K), the points (..., K, M, 3)."""
     cloud, real = stacked
     far = cloud if real.all() else np.where(real[..., None], cloud, np.inf)  # padding: no match
     nearest, ok = _carry(reference, far, body)
-    return nearest, ok, far[np.arange(len(far))[:, None], nearest]
+    return nearest, ok, np.take_along_axis(far, nearest[..., None], axis=-2)
 
 
 def _carry_labels(reference: FloatArray, stacked: tuple[FloatArray, BoolArray], body: Body,
@@ -764,45 +793,68 @@ def _up_score(points: list[list[float]], candidate: tuple[int, ...], body: Body)
     return n[0] * up[0] + n[1] * up[1] + n[2] * up[2]
 
 
-def _carry_from_first(frames: Sequence[ArrayLike], stacked: tuple[FloatArray, BoolArray],
-                      body: Body, window: _Window) -> tuple[Fit | None, tuple[int, ...]]:
-    """The common case in one batched fit: the labelling of frame 0 most likely to win
-    (`_up_score`) is carried to every frame; the carried frames, their mean and frame
-    0's other candidate labellings are fitted together, and frame 0's rows decide
-    exactly as its full labelling would.
+def _carry_from_first(windows: list[Sequence[ArrayLike]],
+                      stacks: list[tuple[FloatArray, BoolArray]],
+                      body: Body) -> list[tuple[_Window, Fit | None, tuple[int, ...]]]:
+    """The common case in one batched fit, for windows of one shape (K, N): in each, the
+    labelling of frame 0 most likely to win (`_up_score`) is carried to every frame; the
+    carried frames, their mean and frame 0's other candidate labellings of every window
+    are fitted together, and frame 0's rows decide exactly as its full labelling would.
 
-    Returns the fit of the mean and the frames in it (valid when those are the frames
-    used), or None when frame 0 does not settle it that simply (the general path).
+    Per window: its frames labelled so, the fit of the mean and the frames in it (valid
+    when those are the frames used), or a fit of None when frame 0 does not settle it
+    that simply (the general path).
     """
-    first = _prepare(frames[0], body, body.distances)
-    if first.error is not None or not first.candidates:
-        return None, ()
-    listed = first.points.tolist()
-    candidates = sorted(first.candidates, key=lambda c: -_up_score(listed, c, body))
-    base, others = candidates[0], candidates[1:]
-    nearest, ok, carried = _carried(first.points[list(base)], stacked, body)
-    if not ok[0]:
-        return None, ()
-    total = len(carried)
-    rows = np.concatenate([first.points[np.array(others, dtype=np.intp).reshape(-1, len(base))]
-                           if others else np.zeros((0, len(base), 3)),
-                           carried, _mean(carried[ok])[None]])  # fmt: skip
-    fit = rot, trans, res, problems = _fit(body, rows)
-    at = len(others)  # frame 0's row of the base labelling
-    try:
-        reference = _decide(_Frame(first.points, [*others, base]), body, fit,
-                            [*range(at), at])  # fmt: skip
-    except MarkersInvalid:
-        return None, ()
-    if reference.indices != base:
-        return None, ()  # another labelling won: the general path
-    chosen = slice(at, at + total)
-    passed = ok & problems.passed[chosen]
-    window.points[passed] = rows[chosen][passed]
-    window.indices[passed] = nearest[passed]
-    window.labelled |= passed
-    end = at + total
-    return (rot[end], trans[end], res[end], problems[end]), tuple(np.flatnonzero(ok).tolist())
+    m = len(body.labels)
+    out: list[tuple[_Window, Fit | None, tuple[int, ...]]] = [
+        (_Window.empty(len(frames), m), None, ()) for frames in windows]  # fmt: skip
+    live: list[tuple[int, _Frame, tuple[int, ...], list[tuple[int, ...]]]] = []
+    for b, frames in enumerate(windows):
+        first = _prepare(frames[0], body, body.distances)
+        if first.error is not None or not first.candidates:
+            continue
+        listed = first.points.tolist()
+        candidates = sorted(first.candidates, key=lambda c: -_up_score(listed, c, body))
+        live.append((b, first, candidates[0], candidates[1:]))
+    if not live:
+        return out
+    references = np.stack([first.points[list(base)] for _, first, base, _ in live])
+    clouds = (np.stack([stacks[b][0] for b, *_ in live]),
+              np.stack([stacks[b][1] for b, *_ in live]))  # fmt: skip
+    nearest, ok, carried = _carried(references, clouds, body)
+    total = carried.shape[1]
+    parts, starts = [], []
+    at = 0
+    for j, (_, first, _, others) in enumerate(live):
+        starts.append(at)
+        if not ok[j, 0]:
+            continue
+        parts += [first.points[np.array(others, dtype=np.intp).reshape(-1, m)], carried[j],
+                  _mean(carried[j][ok[j]])[None]]  # fmt: skip
+        at += len(others) + total + 1
+    if not parts:
+        return out
+    fit = rot, trans, res, problems = _fit(body, np.concatenate(parts))
+    for j, (b, first, base, others) in enumerate(live):
+        if not ok[j, 0]:
+            continue
+        at = starts[j] + len(others)  # frame 0's row of the base labelling
+        try:
+            reference = _decide(_Frame(first.points, [*others, base]), body, fit,
+                                [*range(starts[j], at), at])  # fmt: skip
+        except MarkersInvalid:
+            continue
+        if reference.indices != base:
+            continue  # another labelling won: the general path
+        window = out[b][0]
+        passed = ok[j] & problems.passed[at:at + total]
+        window.points[passed] = carried[j][passed]
+        window.indices[passed] = nearest[j][passed]
+        window.labelled |= passed
+        end = at + total
+        out[b] = (window, (rot[end], trans[end], res[end], problems[end]),
+                  tuple(np.flatnonzero(ok[j]).tolist()))  # fmt: skip
+    return out
 
 
 def _average(window: _Window, body: Body, need: int) -> tuple[
