@@ -35,7 +35,7 @@ import math
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
-from typing import overload
+from typing import Any, TypeVar, overload
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -46,6 +46,7 @@ from cellctl.layout import spread_ratio
 from cellctl.registration import FloatArray, kabsch_batch, residuals_batch
 
 BoolArray = NDArray[np.bool_]
+_A = TypeVar("_A", bound=NDArray[Any])
 IntArray = NDArray[np.intp]
 #: a Kabsch fit checked: R_C_body (3, 3), t_C_body (3,), residuals (M,), why refused or None
 Fit = tuple[FloatArray, FloatArray, FloatArray, str | None]
@@ -60,6 +61,8 @@ MAX_TREE_NODES = 20000
 MAX_POINTS = 256
 #: Two points closer than this many labelling tolerances could both pass for one ball.
 GHOST_TOLERANCES = 2.0
+#: `label_bodies` carries at most this many marker-to-point distances in one array.
+BATCH_DISTANCES = 1 << 18
 
 
 class SecondBody(MarkersInvalid):
@@ -223,6 +226,11 @@ def _pairs(n: int) -> tuple[IntArray, IntArray]:
     """Index pairs i < j of n points (np.triu_indices, remembered)."""
     i, j = np.triu_indices(n, k=1)
     return i, j
+
+
+def _stack(arrays: list[_A]) -> _A:
+    """np.stack, without its cost for the one array of a single window."""
+    return arrays[0][None] if len(arrays) == 1 else np.stack(arrays)  # type: ignore[return-value]
 
 
 def _mean(points: FloatArray) -> FloatArray:
@@ -722,9 +730,13 @@ def label_bodies(windows: Sequence[Sequence[ArrayLike]],
         if stacked is not None:
             shapes.setdefault(stacked[0].shape, []).append((i, stacked))
     carried: dict[int, tuple[_Window, Fit | None, tuple[int, ...]]] = {}
-    for group in shapes.values():
-        found = _carry_from_first([windows[i] for i, _ in group], [st for _, st in group], body)
-        carried.update(zip((i for i, _ in group), found, strict=True))
+    for (k, n, _), same in shapes.items():
+        size = max(1, BATCH_DISTANCES // max(1, k * n * len(body.labels)))
+        for start in range(0, len(same), size):
+            group = same[start:start + size]
+            found = _carry_from_first([windows[i] for i, _ in group], [st for _, st in group],
+                                      body)  # fmt: skip
+            carried.update(zip((i for i, _ in group), found, strict=True))
     out: list[Averaged | MarkersInvalid] = []
     for i, frames in enumerate(windows):
         try:
@@ -770,7 +782,10 @@ def _carried(reference: FloatArray, stacked: tuple[FloatArray, BoolArray],
     cloud, real = stacked
     far = cloud if real.all() else np.where(real[..., None], cloud, np.inf)  # padding: no match
     nearest, ok = _carry(reference, far, body)
-    return nearest, ok, np.take_along_axis(far, nearest[..., None], axis=-2)
+    m = nearest.shape[-1]
+    rows = np.arange(nearest.size // m)[:, None]  # every frame of every window
+    return nearest, ok, far.reshape(-1, far.shape[-2], 3)[rows, nearest.reshape(-1, m)].reshape(
+        *nearest.shape, 3)
 
 
 def _carry_labels(reference: FloatArray, stacked: tuple[FloatArray, BoolArray], body: Body,
@@ -818,9 +833,8 @@ def _carry_from_first(windows: list[Sequence[ArrayLike]],
         live.append((b, first, candidates[0], candidates[1:]))
     if not live:
         return out
-    references = np.stack([first.points[list(base)] for _, first, base, _ in live])
-    clouds = (np.stack([stacks[b][0] for b, *_ in live]),
-              np.stack([stacks[b][1] for b, *_ in live]))  # fmt: skip
+    references = _stack([first.points[list(base)] for _, first, base, _ in live])
+    clouds = _stack([stacks[b][0] for b, *_ in live]), _stack([stacks[b][1] for b, *_ in live])
     nearest, ok, carried = _carried(references, clouds, body)
     total = carried.shape[1]
     parts, starts = [], []

@@ -28,7 +28,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from cellctl.config import CellConfig, Limits, MarkerModel, Recipe, SolverConfig, ToolConfig
-from cellctl.faults import CalibrationInvalid, MarkersInvalid, OutOfLimits
+from cellctl.faults import CalibrationInvalid, CellFault, MarkersInvalid, OutOfLimits
 from cellctl.labelling import (
     Averaged,
     Body,
@@ -37,6 +37,7 @@ from cellctl.labelling import (
     Region,
     RejectedFrame,
     fit_checked,
+    label_bodies,
     label_body,
     label_frame,
     second_instance,
@@ -68,6 +69,7 @@ __all__ = [
     "register_batch",
     "resolve_batch",
     "solve_cycle",
+    "solve_cycles",
     "tool_target",
 ]
 
@@ -542,9 +544,34 @@ def solve_cycle(
     SolutionOutOfLimits (an OutOfLimits).
     """
     calibration.check_matches(cfg)
-    area = work_region(cfg, calibration)
-    body = Body.of(recipe.markers, cfg.solver, recipe.tolerance, area)
-    avg = label_body(frames, body)
+    body = Body.of(recipe.markers, cfg.solver, recipe.tolerance, work_region(cfg, calibration))
+    return _solved(label_body(frames, body), body, recipe, calibration, cfg)
+
+
+def solve_cycles(windows: Sequence[Sequence[ArrayLike]], recipe: Recipe,
+                 calibration: Calibration, cfg: CellConfig) -> list[CycleSolution | CellFault]:
+    """`solve_cycle` of each window, its solution or the fault it raises: the same answers,
+    the windows labelled together (`label_bodies`), for replay --full."""
+    try:
+        calibration.check_matches(cfg)
+    except CalibrationInvalid as fault:
+        return [fault] * len(windows)
+    body = Body.of(recipe.markers, cfg.solver, recipe.tolerance, work_region(cfg, calibration))
+    out: list[CycleSolution | CellFault] = []
+    for avg in label_bodies(windows, body):
+        try:
+            if isinstance(avg, MarkersInvalid):
+                raise avg
+            out.append(_solved(avg, body, recipe, calibration, cfg))
+        except CellFault as fault:
+            out.append(fault)
+    return out
+
+
+def _solved(avg: Averaged, body: Body, recipe: Recipe, calibration: Calibration,
+            cfg: CellConfig) -> CycleSolution:  # fmt: skip
+    """The rest of `solve_cycle` once the casting is labelled: the second-casting check,
+    registration, the chain and the limits."""
     ambiguous = second_instance(avg.leftovers, body)
     if ambiguous is not None:
         raise MarkersInvalid(ambiguous)

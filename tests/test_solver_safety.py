@@ -26,7 +26,7 @@ from cellctl.labelling import (
     rms_limit,
     second_instance,
 )
-from cellctl.solver import Calibration, calibrate, solve_cycle
+from cellctl.solver import Calibration, calibrate, solve_cycle, solve_cycles
 from cellctl.transform import Transform
 
 VALVE = {"A": (-150.0, 0.0, 0.0), "B": (150.0, 0.0, 0.0), "C": (0.0, 150.0, 0.0)}
@@ -326,3 +326,60 @@ def test_a_model_with_markers_inside_the_ghost_radius_is_a_config_error() -> Non
              "D": (0.0, 158.0, 0.0)}  # fmt: skip
     with pytest.raises(ValueError, match=r"two markers are 8.0 mm apart, within twice"):
         make_cfg(close)
+
+
+# --- many windows solved together (replay --full) ---------------------------------------------
+
+
+def _same_answer(alone: Any, together: Any) -> None:
+    """`solve_cycle`'s outcome (a CycleSolution or the fault raised) and `solve_cycles`'."""
+    if isinstance(alone, CellFault):
+        assert type(together) is type(alone) and together.code is alone.code
+        assert together.reason == alone.reason
+        return
+    assert not isinstance(together, CellFault), together
+    np.testing.assert_allclose(together.motion.matrix(), alone.motion.matrix(), atol=1e-9)
+    assert together.used == alone.used and together.rejected == alone.rejected
+    assert together.labels == alone.labels
+
+
+def test_windows_solved_together_give_each_its_own_answer() -> None:
+    """`solve_cycles` over a mix of windows (clean, strays, markers hidden in some or all
+    frames, frames of other sizes, empty frames, none, a ghost, a NaN, two castings, a
+    casting out of limits) gives every window exactly what `solve_cycle` gives it."""
+    rng = np.random.default_rng(12)
+    cfg = make_cfg()
+    cal = calibration(cfg, rng)
+    recipe = cfg.recipes[7]
+    model = recipe.markers.points()
+    windows: list[list[np.ndarray]] = []
+    for n in range(24):  # four windows of each shape: they share one batched fit
+        pose = casting(*rng.uniform(-150, 150, 2), rng.uniform(-180, 180))
+        windows.append(window(rng, [pose.apply(model)], strays=n % 6))
+    pose = casting(10.0, 20.0, 30.0)
+    hidden = window(rng, [pose.apply(model)], strays=2)
+    for k in (1, 4):
+        hidden[k] = hidden[k][:2]  # a few frames short of a marker: other sizes
+    windows.append(hidden)
+    windows.append(window(rng, [pose.apply(model)[:2]], strays=3))  # a marker always hidden
+    windows.append([np.zeros((0, 3))] * 10)  # empty frames
+    windows.append([])  # no frames at all
+    ghost = pose.apply(model)[0] + [0.0, 3.25, 0.0]
+    windows.append(window(rng, [pose.apply(model)], extra=ghost[None]))
+    nan = window(rng, [pose.apply(model)], strays=2)
+    nan[3][0, 1] = np.nan
+    windows.append(nan)
+    windows.append(window(rng, [pose.apply(model), casting(480, 180, 30).apply(model)]))
+    windows.append(window(rng, [casting(0, 0, 0).apply(model)[:2],
+                                casting(480, 180, 30).apply(model)]))  # fmt: skip
+    windows.append(window(rng, [casting(5000.0, 0.0, 0.0).apply(model)]))  # out of limits
+    found = solve_cycles(windows, recipe, cal, cfg)
+    assert len(found) == len(windows)
+    for frames, together in zip(windows, found, strict=True):
+        try:
+            alone: Any = solve_cycle(frames, recipe, cal, cfg)
+        except CellFault as fault:
+            alone = fault
+        _same_answer(alone, together)
+    kinds = {type(f).__name__ for f in found}
+    assert {"CycleSolution", "MarkersInvalid", "SolutionOutOfLimits"} <= kinds

@@ -7,7 +7,8 @@ again within 1e-6 mm / 1e-6 deg, and a solver fault must come out with the same 
 
 Two ways to re-solve, with the same verdicts:
 
-- full (`solve_cycle`, ~1.5 ms a cycle): labelling, averaging, registration, limits;
+- full (`solve_cycle`; the cycles of one recipe and calibration together through
+  `solve_cycles`, the same answers): labelling, averaging, registration, limits;
   what today's solver makes of the raw frames.
 - batch (the default, for speed): the frames the record says were used are matched
   to the recorded labelled means (nearest point, within the labelling tolerance),
@@ -32,7 +33,14 @@ from cellctl.audit.cycles import CycleRecord, Frame
 from cellctl.closed_loop import CastingSeen, measure_tool, tool_at_home
 from cellctl.config import CellConfig, ConfigError, Recipe
 from cellctl.faults import CellFault, FaultCode, NotCalibrated, OutOfLimits, UnknownRecipe
-from cellctl.solver import Calibration, calibrate, check_limits, resolve_batch, solve_cycle
+from cellctl.solver import (
+    Calibration,
+    calibrate,
+    check_limits,
+    resolve_batch,
+    solve_cycle,
+    solve_cycles,
+)
 from cellctl.transform import FloatArray, Transform
 from cellctl.transform_batch import matrices_from_oat, rotation_angles_deg
 
@@ -102,6 +110,7 @@ class Verifier:
     def verify(self, cycles: Sequence[CycleRecord]) -> list[Check]:
         checks: list[Check | None] = [None] * len(cycles)
         prepared: dict[tuple[int, ...], list[_Fast]] = defaultdict(list)
+        together: dict[tuple[int, str, str], list[tuple[int, _Job]]] = defaultdict(list)
         for i, cycle in enumerate(cycles):
             early = _precheck(cycle)
             if early is not None:
@@ -112,7 +121,9 @@ class Verifier:
                 checks[i] = job
                 continue
             fast = None if self.full or job.config.closed_loop else _fast_inputs(i, job)
-            if fast is None:
+            if fast is None and self.full and _plain(job):
+                together[(id(job.config), job.recipe_key, job.calibration_key)].append((i, job))
+            elif fast is None:
                 checks[i] = _full(job)
             else:
                 prepared[fast.points.shape + fast.target.shape].append(fast)
@@ -127,6 +138,9 @@ class Verifier:
         for group in solvable.values():
             for i, check in _batch(group):
                 checks[i] = check
+        for jobs in together.values():
+            for (i, job), outcome in zip(jobs, _solve_together([j for _, j in jobs]), strict=True):
+                checks[i] = judge(job.cycle, outcome, "re-solved")
         return [c if c is not None else (Verdict.UNVERIFIABLE, "not checked") for c in checks]
 
     def _job(self, cycle: CycleRecord) -> _Job | Check:
@@ -243,6 +257,22 @@ def _closed_loop(job: _Job, calibration: Calibration, recipe: Recipe) -> Check:
         return Verdict.MISMATCH, "; ".join(problems)
     return verdict, (f"{detail}; {looks}, {len(cycle.verifications)} verification(s) and "
                      f"{len(corrective_moves(cycle))} correction(s) re-derived")
+
+
+def _plain(job: _Job) -> bool:
+    """A production cycle `_full` re-solves with `solve_cycle` alone (recipe and
+    calibration known, open loop): such cycles can be solved together."""
+    return (not job.cycle.is_calibration and not job.config.closed_loop
+            and job.recipe is not None and isinstance(job.calibration, Calibration))
+
+
+def _solve_together(jobs: list[_Job]) -> list[Outcome]:
+    """`_solve` of plain jobs sharing config, recipe and calibration, in one `solve_cycles`."""
+    first = jobs[0]
+    assert first.recipe is not None and isinstance(first.calibration, Calibration)
+    found = solve_cycles([job.frames for job in jobs], first.recipe, first.calibration,
+                         first.config)  # fmt: skip
+    return [s if isinstance(s, CellFault) else s.motion for s in found]
 
 
 def _solve(job: _Job) -> Outcome:
