@@ -866,8 +866,8 @@ def _carry_from_first(windows: list[Sequence[ArrayLike]],
         window.indices[passed] = nearest[j][passed]
         window.labelled |= passed
         end = at + total
-        out[b] = (window, (rot[end], trans[end], res[end], problems[end]),
-                  tuple(np.flatnonzero(ok[j]).tolist()))  # fmt: skip
+        included = tuple(range(total)) if ok[j].all() else tuple(np.flatnonzero(ok[j]).tolist())
+        out[b] = (window, (rot[end], trans[end], res[end], problems[end]), included)
     return out
 
 
@@ -962,8 +962,8 @@ def second_instance(leftovers: Leftovers, body: Body) -> str | None:
     dm = body.pair_distances
     reach = body.radius + tol
     cloud = leftovers.points
-    if cloud.shape[1] < 2:
-        return None
+    if min(cloud.shape[:2]) == 0 or np.count_nonzero(~np.isnan(cloud[..., 0]), axis=-1).max() < 2:
+        return None  # no frame has two points left
     if area is not None:  # too far from the area to be part of a body inside it
         far = ~(area.distance(cloud) <= reach)
         cloud = np.where(far[..., None], np.nan, cloud)

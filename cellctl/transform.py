@@ -15,6 +15,7 @@ The conventions and their singularities are written once, batched, in
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -155,7 +156,7 @@ class Transform:
 
     def distance_to(self, other: Transform) -> tuple[float, float]:
         """(translation distance in mm, rotation angle between them in degrees)."""
-        dt = float(np.linalg.norm(self.translation - other.translation))
+        dt = math.dist(self.translation.tolist(), other.translation.tolist())
         return dt, rotation_angle_deg(self.rotation.T @ other.rotation)
 
     def to_list(self) -> list[list[float]]:
