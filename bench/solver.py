@@ -36,6 +36,7 @@ from cellctl.solver import (
     register_batch,
     resolve_batch,
     solve_cycle,
+    solve_cycles,
     tool_target,
 )
 from cellctl.transform import Transform
@@ -168,6 +169,11 @@ def bench_cycle(rng: np.random.Generator, runs: int, strays: int = 5) -> None:
         numpy_kabsch(labelled[i % len(labelled)], model)
         peer.append(time.perf_counter() - start)
         cpu_peer.append(time.thread_time() - c0)
+    many = windows * 50  # replay --full: the windows of one recipe solved together
+    start, c0 = time.perf_counter(), time.thread_time()
+    solved = solve_cycles(many, recipe, cal, cfg)
+    together, together_cpu = time.perf_counter() - start, time.thread_time() - c0
+    assert not any(isinstance(s, CellFault) for s in solved)
     cal_times = []
     for _ in range(max(5, runs // 20)):
         start = time.perf_counter()
@@ -186,6 +192,9 @@ def bench_cycle(rng: np.random.Generator, runs: int, strays: int = 5) -> None:
     cpu_med, cpu_peer_med = statistics.median(cpu), statistics.median(cpu_peer)
     print(f"  thread CPU time, medians: solve_cycle {cpu_med * 1e6:.0f} us, numpy Kabsch "
           f"{cpu_peer_med * 1e6:.0f} us; ratio {cpu_med / cpu_peer_med:.1f}x")  # fmt: skip
+    print(f"  solve_cycles, {len(many)} such windows together (replay --full): "
+          f"{together / len(many) * 1e6:.0f} us a window ({together_cpu / len(many) * 1e6:.0f} us "
+          f"thread CPU)")  # fmt: skip
     print(f"calibrate (K=100 frames, 4 markers + 1 stray): median "
           f"{statistics.median(cal_times) * 1e3:.1f} ms")  # fmt: skip
 
