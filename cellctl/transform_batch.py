@@ -3,7 +3,9 @@
 Modelled on pytransform3d's `batch_rotations`: every function takes arrays with any
 leading batch shape `...` and states its convention, shapes, units and singularities.
 `cellctl.transform` (one pose) and the replay's batch checks both call these, so a
-convention is written once.
+convention is written once: each formula is one function of its inputs and of the
+numpy functions it uses (`np`, or `_Floats`, the same on Python floats), and the
+`..._one` twins run it on one pose's floats, without numpy's per-call overhead.
 
 Conventions (docs/solver.md): active rotations, right-handed frames,
 `R_XY` has {Y}'s axes as columns in {X}. Angles in radians unless a name ends in
