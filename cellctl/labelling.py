@@ -782,10 +782,17 @@ def _carried(reference: FloatArray, stacked: tuple[FloatArray, BoolArray],
     cloud, real = stacked
     far = cloud if real.all() else np.where(real[..., None], cloud, np.inf)  # padding: no match
     nearest, ok = _carry(reference, far, body)
-    m = nearest.shape[-1]
-    rows = np.arange(nearest.size // m)[:, None]  # every frame of every window
-    return nearest, ok, far.reshape(-1, far.shape[-2], 3)[rows, nearest.reshape(-1, m)].reshape(
-        *nearest.shape, 3)
+    return nearest, ok, _gather(far, nearest)
+
+
+def _gather(points: FloatArray, index: IntArray) -> FloatArray:
+    """`points` (..., K, N, 3) at `index` (..., K, M): the indexed points of every frame,
+    (..., K, M, 3); one window's frames (K or 1, K) by plain indexing (the cheap case)."""
+    if points.ndim == 4 and len(points) == 1:
+        return _gather(points[0], index[0])[None]
+    if points.ndim == 3:
+        return points[np.arange(len(points))[:, None], index]
+    return np.take_along_axis(points, index[..., None], axis=-2)
 
 
 def _carry_labels(reference: FloatArray, stacked: tuple[FloatArray, BoolArray], body: Body,
