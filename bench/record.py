@@ -8,7 +8,7 @@
 3. replay of N recorded cycles (default 10,000; 2 % markers invalid, 1 % out of limits,
    1 % e-stopped): cycles verified per second, median of 3 runs (target >= 2,000/s),
    beside a bare read of the same file with mcap's own reader (the ratio), and the
-   --full path on a sample;
+   --full path on a sample of 1000 cycles (`--only full`: that alone);
 4. the hash chain and the head signature on the writer thread: us per cycle for the
    chain alone (every message of a recorded cycle folded, its summary sealed, the head
    record built) and with one Ed25519 signature a cycle (a real cell's cycles are longer
