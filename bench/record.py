@@ -8,7 +8,7 @@
 3. replay of N recorded cycles (default 10,000; 2 % markers invalid, 1 % out of limits,
    1 % e-stopped): cycles verified per second, median of 3 runs (target >= 2,000/s),
    beside a bare read of the same file with mcap's own reader (the ratio), and the
-   --full path on a sample;
+   --full path on a sample of 1000 cycles (`--only full`: that alone);
 4. the hash chain and the head signatures on the writer thread, us per cycle (target
    < 50 us): the chain alone (every message of a recorded cycle folded, its summary
    sealed); at the signing cadence (recording.sign_links / sign_seconds) with the cycles
@@ -292,6 +292,19 @@ def parallel_replay(log_dir: Path, cycles: int, jobs: int, files: int = 8) -> No
           f"(bare mcap read of the files: {bare:.2f} s, one process)")
 
 
+def full_replay(log_dir: Path, cycles: int) -> Path:
+    """`replay --full` (every cycle labelled and solved again) of `cycles` recorded cycles:
+    prints cycles/s (wall) and the CPU time a cycle; returns the file."""
+    path = make_cycles(log_dir, cycles)
+    t0, c0 = time.perf_counter(), time.process_time()
+    full = replay([path], full=True)
+    dt, cpu = time.perf_counter() - t0, time.process_time() - c0
+    assert full.ok, full.problems
+    print(f"replay --full: {len(full.rows) / dt:.0f} cycles/s on {len(full.rows)} cycles "
+          f"(CPU {cpu / len(full.rows) * 1e3:.2f} ms a cycle)")
+    return path
+
+
 def report_time(paths: list[Path]) -> None:
     import matplotlib
 
@@ -312,7 +325,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--cycles", type=int, default=10_000)
     parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
-    parser.add_argument("--only", choices=("parallel", "report", "chain"),
+    parser.add_argument("--only", choices=("parallel", "report", "chain", "full"),
                         help="only this part (the others take minutes)")
     args = parser.parse_args()
     if args.only:
@@ -321,6 +334,8 @@ def main() -> None:
                 parallel_replay(Path(tmp), args.cycles, args.jobs)
             elif args.only == "chain":
                 print_chain_cost(chain_cost(make_cycles(Path(tmp) / "r", 20), Path(tmp) / "key"))
+            elif args.only == "full":
+                full_replay(Path(tmp), min(1000, args.cycles))
             else:
                 report_time(expand_paths([make_cycles(Path(tmp), args.cycles).parent]))
         return
@@ -353,12 +368,7 @@ def main() -> None:
               f"{dict(result.counts)}")
         print(f"bare mcap read of the same files: {messages} messages in {bare:.2f} s; "
               f"replay / bare read = {dt / bare:.2f}")
-        sample = root / "sample"
-        small = make_cycles(sample, min(1000, args.cycles))
-        t0 = time.perf_counter()
-        full = replay([small], full=True)
-        dt = time.perf_counter() - t0
-        print(f"replay --full: {len(full.rows) / dt:.0f} cycles/s on {len(full.rows)} cycles")
+        small = full_replay(root / "sample", min(1000, args.cycles))
         print_chain_cost(chain_cost(small, root / "key.pem"))
         report_time(paths)
         parallel_replay(root / "parallel", args.cycles, args.jobs)

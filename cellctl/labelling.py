@@ -35,7 +35,7 @@ import math
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
-from typing import overload
+from typing import Any, TypeVar, overload
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -46,6 +46,7 @@ from cellctl.layout import spread_ratio
 from cellctl.registration import FloatArray, kabsch_batch, residuals_batch
 
 BoolArray = NDArray[np.bool_]
+_A = TypeVar("_A", bound=NDArray[Any])
 IntArray = NDArray[np.intp]
 #: a Kabsch fit checked: R_C_body (3, 3), t_C_body (3,), residuals (M,), why refused or None
 Fit = tuple[FloatArray, FloatArray, FloatArray, str | None]
@@ -60,6 +61,8 @@ MAX_TREE_NODES = 20000
 MAX_POINTS = 256
 #: Two points closer than this many labelling tolerances could both pass for one ball.
 GHOST_TOLERANCES = 2.0
+#: `label_bodies` carries at most this many marker-to-point distances in one array.
+BATCH_DISTANCES = 1 << 18
 
 
 class SecondBody(MarkersInvalid):
@@ -176,31 +179,46 @@ class Body:
     #: the largest distance of a marker from the model origin (mm)
     radius: float
 
-    @functools.cached_property
-    def distances(self) -> FloatArray:
-        """The model's pairwise distances (M, M)."""
-        return _distances(self.model)
-
-    @property
-    def min_cos_tilt(self) -> float:
-        return math.cos(math.radians(self.max_tilt_deg))
+    #: the model's pairwise distances (M, M)
+    distances: FloatArray
+    min_cos_tilt: float
+    #: `up` times the sign of the z of the first three markers' normal in the model
+    up_facing: tuple[float, float, float]
 
     @classmethod
     def of(cls, model: MarkerModel, cfg: SolverConfig, tolerance_mm: float = 0.0,
            area: Region | None = None) -> Body:  # fmt: skip
         """`tolerance_mm`: the casting tolerance (0 for the rod); `area`: where the body's
         origin must lie (None: anywhere)."""
-        # a few markers: plain floats are cheaper than numpy's call overhead here
-        coords = list(model.markers.values())
-        n = len(coords)
-        pairs = [math.dist(coords[i], coords[j]) for i in range(n) for j in range(i + 1, n)]
-        norm = math.hypot(*cfg.up_axis)
-        return cls(model.labels, np.array(coords, dtype=float),
-                   cfg.labelling_tolerance(tolerance_mm),
-                   rms_limit(n, cfg.marker_sigma, tolerance_mm),
-                   np.array([v / norm for v in cfg.up_axis]), cfg.max_tilt_deg,
-                   cfg.collinear_ratio, area, np.array(pairs),
-                   max(math.hypot(*c) for c in coords))  # fmt: skip
+        body = _body(tuple(model.markers.items()), cfg.labelling_tolerance(tolerance_mm),
+                     rms_limit(len(model.markers), cfg.marker_sigma, tolerance_mm),
+                     cfg.up_axis, cfg.max_tilt_deg, cfg.collinear_ratio)  # fmt: skip
+        return body if area is None else replace(body, area=area)
+
+
+@functools.lru_cache(maxsize=256)
+def _body(markers: tuple[tuple[str, tuple[float, float, float]], ...], tol: float,
+          limit: float, up_axis: tuple[float, float, float], max_tilt_deg: float,
+          collinear_ratio: float) -> Body:  # fmt: skip
+    """A Body without a work area, remembered: a cell solves the same few bodies every
+    cycle, and the arrays are never written (Body is frozen, its arrays read only)."""
+    labels = tuple(k for k, _ in markers)
+    coords = [c for _, c in markers]
+    n = len(coords)
+    model = np.array(coords, dtype=float)
+    distances = _distances(model)
+    pairs = distances[_pairs(n)]
+    norm = math.hypot(*up_axis)
+    up = np.array([v / norm for v in up_axis])
+    for array in (model, distances, pairs, up):
+        array.flags.writeable = False
+    (x0, y0, _), (x1, y1, _), (x2, y2, _) = coords[:3]
+    facing = math.copysign(1.0, (x1 - x0) * (y2 - y0) - (y1 - y0) * (x2 - x0))
+    return Body(labels, model, tol, limit, up, max_tilt_deg, collinear_ratio, None, pairs,
+                max(math.hypot(*c) for c in coords), distances,
+                math.cos(math.radians(max_tilt_deg)),
+                (facing * up_axis[0] / norm, facing * up_axis[1] / norm,
+                 facing * up_axis[2] / norm))  # fmt: skip
 
 
 @functools.cache
@@ -208,6 +226,11 @@ def _pairs(n: int) -> tuple[IntArray, IntArray]:
     """Index pairs i < j of n points (np.triu_indices, remembered)."""
     i, j = np.triu_indices(n, k=1)
     return i, j
+
+
+def _stack(arrays: list[_A]) -> _A:
+    """np.stack, without its cost for the one array of a single window."""
+    return arrays[0][None] if len(arrays) == 1 else np.stack(arrays)  # type: ignore[return-value]
 
 
 def _mean(points: FloatArray) -> FloatArray:
@@ -279,9 +302,9 @@ def _as_points(frame: ArrayLike) -> FloatArray:
         raise MarkersInvalid(f"points must be a list of [x, y, z], got shape {pts.shape}")
     if len(pts) > MAX_POINTS:
         raise MarkersInvalid(f"{len(pts)} points in one frame, more than {MAX_POINTS}")
-    bad = np.flatnonzero(~np.isfinite(pts).all(axis=1))
-    if bad.size:
-        raise MarkersInvalid(f"point {int(bad[0])} has a non-finite coordinate {pts[bad[0]]}")
+    if not np.isfinite(pts.sum()):
+        bad = int(np.flatnonzero(~np.isfinite(pts).all(axis=1))[0])
+        raise MarkersInvalid(f"point {bad} has a non-finite coordinate {pts[bad]}")
     return pts
 
 
@@ -476,30 +499,33 @@ def fit_checked(points: ArrayLike, body: Body) -> tuple[FloatArray, FloatArray, 
     return rot[0], trans[0], res[0], problems[0]
 
 
-def _decide(
-    frame: _Frame,
-    body: Body,
-    poses: tuple[FloatArray, FloatArray, FloatArray],
-    problems: Sequence[str | None],
-) -> Labelled:
-    """Pick the one surviving candidate of a frame, or say why there is none or several."""
-    rot, _, res = poses
-    alive = [i for i, p in enumerate(problems) if p is None]
+def _decide(frame: _Frame, body: Body, fit: tuple[FloatArray, FloatArray, FloatArray, _Problems],
+            rows: list[int]) -> Labelled:  # fmt: skip
+    """Pick the one surviving candidate of a frame, or say why there is none or several.
+
+    `fit` is a batch of fits, `rows` the rows of this frame's candidates in it (in order);
+    a refusal is worded only when it is the frame's answer.
+    """
+    rot, trans, res, problems = fit
+    passed = problems.passed[rows].tolist()
+    alive = [i for i, ok in enumerate(passed) if ok]
     if not alive:
-        rms = np.nan_to_num(np.mean(res**2, axis=-1), nan=np.inf)
-        raise MarkersInvalid(f"no labelling passes the checks: {problems[int(np.argmin(rms))]}")
-    sq = (res * res).sum(axis=-1).tolist()
-    order = sorted(alive, key=lambda i: sq[i])
-    chosen = order[0]
-    if len(order) > 1:
-        _check_one_pose(frame, body, order, poses)
+        rms = np.nan_to_num(np.mean(res[rows] ** 2, axis=-1), nan=np.inf)
+        reason = problems[rows[int(np.argmin(rms))]]
+        raise MarkersInvalid(f"no labelling passes the checks: {reason}")
+    chosen = alive[0]
+    if len(alive) > 1:
+        sq = (res[rows] ** 2).sum(axis=-1).tolist()
+        order = sorted(alive, key=lambda i: sq[i])
+        chosen = order[0]
+        _check_one_pose(frame, body, order, (rot[rows], trans[rows], res[rows]))
     idx = frame.candidates[chosen]
     return Labelled(
         labels=body.labels,
         points=frame.points[list(idx)],
         indices=idx,
-        rotation=rot[chosen],
-        residuals=res[chosen],
+        rotation=rot[rows[chosen]],
+        residuals=res[rows[chosen]],
         strays=len(frame.points) - len(body.labels),
     )
 
@@ -544,17 +570,17 @@ def _label_full(frames: Sequence[ArrayLike], body: Body) -> list[Labelled | Mark
         off + np.asarray(c) for w, off in zip(work, offsets, strict=False) for c in w.candidates
     ]
     measured = pool[np.array(index, dtype=int).reshape(-1, len(body.labels))]
-    rot, trans, res, problems = _fit(body, measured)
+    fit = _fit(body, measured)
     out: list[Labelled | MarkersInvalid] = []
     start = 0
     for w in work:
         if w.error is not None:
             out.append(w.error)
             continue
-        sl = slice(start, start + len(w.candidates))
-        start = sl.stop
+        rows = list(range(start, start + len(w.candidates)))
+        start += len(w.candidates)
         try:
-            out.append(_decide(w, body, (rot[sl], trans[sl], res[sl]), problems[sl]))
+            out.append(_decide(w, body, fit, rows))
         except MarkersInvalid as err:
             out.append(err)
     return out
@@ -630,13 +656,14 @@ def _carry(reference: FloatArray, cloud: FloatArray,
            body: Body) -> tuple[IntArray, BoolArray]:  # fmt: skip
     """Labels of a reference frame carried to every frame by nearest neighbour.
 
-    `cloud` is (K, N, 3), padded with inf. Returns per frame the point index of each
-    marker (K, M) and whether the carry holds (K,): each marker's nearest point is
+    `cloud` is (..., K, N, 3), padded with inf, `reference` (..., M, 3). Returns per frame
+    the point index of each marker (..., K, M) and whether the carry holds (..., K):
+    each marker's nearest point is
     within tol of the reference, and no other point is within 3 tol of it (a ghost
     within 2 tol of the ball itself would be; the full labelling then decides).
     """
-    diff = cloud[:, None, :, :] - reference[None, :, None, :]
-    d2 = np.einsum("kmnj,kmnj->kmn", diff, diff)
+    diff = cloud[..., :, None, :, :] - reference[..., None, :, None, :]
+    d2 = np.einsum("...j,...j->...", diff, diff)
     nearest = d2.argmin(axis=-1)
     within = d2.min(axis=-1) <= body.tol**2
     crowded = (d2 < (3.0 * GHOST_TOLERANCES / 2.0 * body.tol) ** 2).sum(axis=-1) > 1
@@ -661,6 +688,8 @@ class _Window:
 
     def open(self) -> list[int]:
         """Frames neither labelled nor refused yet."""
+        if self.labelled.all():
+            return []
         return [k for k in np.flatnonzero(~self.labelled).tolist() if k not in self.failures]
 
     def put(self, k: int, outcome: Labelled | MarkersInvalid) -> None:
@@ -685,40 +714,85 @@ def label_body(frames: Sequence[ArrayLike], body: Body) -> Averaged:
     MarkersInvalid. `Averaged.consumed` says which points of each frame are the body,
     `Averaged.leftovers` what is left.
     """
+    found = label_bodies([frames], body)[0]
+    if isinstance(found, MarkersInvalid):
+        raise found
+    return found
+
+
+def label_bodies(windows: Sequence[Sequence[ArrayLike]],
+                 body: Body) -> list[Averaged | MarkersInvalid]:  # fmt: skip
+    """`label_body` of each window (its result or its refusal), the same answers; the
+    windows of one shape share the carry's arrays and one batched fit (replay --full)."""
+    stacks = [_stacked(frames) if len(frames) else None for frames in windows]
+    shapes: dict[tuple[int, ...], list[tuple[int, tuple[FloatArray, BoolArray]]]] = {}
+    for i, stacked in enumerate(stacks):
+        if stacked is not None:
+            shapes.setdefault(stacked[0].shape, []).append((i, stacked))
+    carried: dict[int, tuple[_Window, Fit | None, tuple[int, ...]]] = {}
+    for (k, n, _), same in shapes.items():
+        size = max(1, BATCH_DISTANCES // max(1, k * n * len(body.labels)))
+        for start in range(0, len(same), size):
+            group = same[start:start + size]
+            found = _carry_from_first([windows[i] for i, _ in group], [st for _, st in group],
+                                      body)  # fmt: skip
+            carried.update(zip((i for i, _ in group), found, strict=True))
+    out: list[Averaged | MarkersInvalid] = []
+    for i, frames in enumerate(windows):
+        try:
+            out.append(_label_window(frames, stacks[i], body, carried.get(i)))
+        except MarkersInvalid as err:
+            out.append(err)
+    return out
+
+
+def _label_window(frames: Sequence[ArrayLike], stacked: tuple[FloatArray, BoolArray] | None,
+                  body: Body,
+                  first: tuple[_Window, Fit | None, tuple[int, ...]] | None) -> Averaged:
+    """`label_body` of one window, given what the carry from frame 0 made of it (`first`)."""
     total = len(frames)
     if total == 0:
         raise MarkersInvalid("no marker frames to measure")
-    stacked = _stacked(frames)
-    window = _Window.empty(total, len(body.labels))
-    fit: Fit | None = None
-    included: tuple[int, ...] = ()
-    if stacked is not None:
-        fit, included = _carry_from_first(frames, stacked, body, window)
-        if fit is None:  # the first frames need the full tree
-            window = _Window.empty(total, len(body.labels))
-            for k in range(total):
-                first = _label_full([frames[k]], body)[0]
-                window.put(k, first)
-                if isinstance(first, Labelled):
-                    _carry_labels(first.points, stacked, body, window)
-                    break
+    window, fit, included = first or (_Window.empty(total, len(body.labels)), None, ())
+    if stacked is not None and fit is None:  # the first frames need the full tree
+        window = _Window.empty(total, len(body.labels))
+        for k in range(total):
+            labelled = _label_full([frames[k]], body)[0]
+            window.put(k, labelled)
+            if isinstance(labelled, Labelled):
+                _carry_labels(labelled.points, stacked, body, window)
+                break
     rest = window.open()
     if rest:
         for k, o in zip(rest, _label_full([frames[k] for k in rest], body), strict=True):
             window.put(k, o)
-    avg = _average(window, body, min_good_frames(total))
-    if avg.used != included:
+    points, used, rejected, consumed = _average(window, body, min_good_frames(total))
+    if used != included:
         fit = None  # the mean fitted is not of the frames used
-    return replace(avg, leftovers=_leftovers(frames, stacked, avg), fit=fit)
+    second = tuple(sorted(window.second_bodies))
+    return Averaged(body.labels, points, used, total, rejected, consumed,
+                    _leftovers(frames, stacked, used, window.indices, second), fit,
+                    second)  # fmt: skip
 
 
 def _carried(reference: FloatArray, stacked: tuple[FloatArray, BoolArray],
              body: Body) -> tuple[IntArray, BoolArray, FloatArray]:  # fmt: skip
-    """Carry: point index per marker (K, M), whether it holds (K,), the points (K, M, 3)."""
+    """Carry (`reference` (..., M, 3) into windows (..., K, N, 3)): point index per marker
+    (..., K, M), whether it holds (..., K), the points (..., K, M, 3)."""
     cloud, real = stacked
-    far = np.where(real[..., None], cloud, np.inf)  # padding never matches
+    far = cloud if real.all() else np.where(real[..., None], cloud, np.inf)  # padding: no match
     nearest, ok = _carry(reference, far, body)
-    return nearest, ok, far[np.arange(len(far))[:, None], nearest]
+    return nearest, ok, _gather(far, nearest)
+
+
+def _gather(points: FloatArray, index: IntArray) -> FloatArray:
+    """`points` (..., K, N, 3) at `index` (..., K, M): the indexed points of every frame,
+    (..., K, M, 3); one window's frames (K or 1, K) by plain indexing (the cheap case)."""
+    if points.ndim == 4 and len(points) == 1:
+        return _gather(points[0], index[0])[None]
+    if points.ndim == 3:
+        return points[np.arange(len(points))[:, None], index]
+    return np.take_along_axis(points, index[..., None], axis=-2)
 
 
 def _carry_labels(reference: FloatArray, stacked: tuple[FloatArray, BoolArray], body: Body,
@@ -731,62 +805,83 @@ def _carry_labels(reference: FloatArray, stacked: tuple[FloatArray, BoolArray], 
     window.labelled |= passed
 
 
-def _up_score(points: FloatArray, candidate: tuple[int, ...], body: Body) -> float:
+def _up_score(points: list[list[float]], candidate: tuple[int, ...], body: Body) -> float:
     """How far up the body's z would point with this labelling, from its first three
     markers' normal (a cheap guess to put the likely winner first; the fit decides)."""
-    q0, q1, q2 = (points[i].tolist() for i in candidate[:3])
-    m0, m1, m2 = (body.model[i].tolist() for i in range(3))
+    q0, q1, q2 = (points[i] for i in candidate[:3])
     a, b = [q1[k] - q0[k] for k in range(3)], [q2[k] - q0[k] for k in range(3)]
-    c, d = [m1[k] - m0[k] for k in range(3)], [m2[k] - m0[k] for k in range(3)]
     n = (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
-    model_z = c[0] * d[1] - c[1] * d[0]  # the model normal's z component
-    up = body.up.tolist()
-    return math.copysign(1.0, model_z) * (n[0] * up[0] + n[1] * up[1] + n[2] * up[2])
+    up = body.up_facing
+    return n[0] * up[0] + n[1] * up[1] + n[2] * up[2]
 
 
-def _carry_from_first(frames: Sequence[ArrayLike], stacked: tuple[FloatArray, BoolArray],
-                      body: Body, window: _Window) -> tuple[Fit | None, tuple[int, ...]]:
-    """The common case in one batched fit: the labelling of frame 0 most likely to win
-    (`_up_score`) is carried to every frame; the carried frames, their mean and frame
-    0's other candidate labellings are fitted together, and frame 0's rows decide
-    exactly as its full labelling would.
+def _carry_from_first(windows: list[Sequence[ArrayLike]],
+                      stacks: list[tuple[FloatArray, BoolArray]],
+                      body: Body) -> list[tuple[_Window, Fit | None, tuple[int, ...]]]:
+    """The common case in one batched fit, for windows of one shape (K, N): in each, the
+    labelling of frame 0 most likely to win (`_up_score`) is carried to every frame; the
+    carried frames, their mean and frame 0's other candidate labellings of every window
+    are fitted together, and frame 0's rows decide exactly as its full labelling would.
 
-    Returns the fit of the mean and the frames in it (valid when those are the frames
-    used), or None when frame 0 does not settle it that simply (the general path).
+    Per window: its frames labelled so, the fit of the mean and the frames in it (valid
+    when those are the frames used), or a fit of None when frame 0 does not settle it
+    that simply (the general path).
     """
-    first = _prepare(frames[0], body, body.distances)
-    if first.error is not None or not first.candidates:
-        return None, ()
-    candidates = sorted(first.candidates, key=lambda c: -_up_score(first.points, c, body))
-    base, others = candidates[0], candidates[1:]
-    nearest, ok, carried = _carried(first.points[list(base)], stacked, body)
-    if not ok[0]:
-        return None, ()
-    total = len(carried)
-    rows = np.concatenate([first.points[np.array(others, dtype=np.intp).reshape(-1, len(base))]
-                           if others else np.zeros((0, len(base), 3)),
-                           carried, _mean(carried[ok])[None]])  # fmt: skip
-    rot, trans, res, problems = _fit(body, rows)
-    at = len(others)  # frame 0's row of the base labelling
-    starts = [*range(at), at]
-    try:
-        reference = _decide(_Frame(first.points, [*others, base]), body,
-                            (rot[starts], trans[starts], res[starts]),
-                            [problems[i] for i in starts])  # fmt: skip
-    except MarkersInvalid:
-        return None, ()
-    if reference.indices != base:
-        return None, ()  # another labelling won: the general path
-    chosen = slice(at, at + total)
-    passed = ok & problems.passed[chosen]
-    window.points[passed] = rows[chosen][passed]
-    window.indices[passed] = nearest[passed]
-    window.labelled |= passed
-    end = at + total
-    return (rot[end], trans[end], res[end], problems[end]), tuple(np.flatnonzero(ok).tolist())
+    m = len(body.labels)
+    out: list[tuple[_Window, Fit | None, tuple[int, ...]]] = [
+        (_Window.empty(len(frames), m), None, ()) for frames in windows]  # fmt: skip
+    live: list[tuple[int, _Frame, tuple[int, ...], list[tuple[int, ...]]]] = []
+    for b, frames in enumerate(windows):
+        first = _prepare(frames[0], body, body.distances)
+        if first.error is not None or not first.candidates:
+            continue
+        listed = first.points.tolist()
+        candidates = sorted(first.candidates, key=lambda c: -_up_score(listed, c, body))
+        live.append((b, first, candidates[0], candidates[1:]))
+    if not live:
+        return out
+    references = _stack([first.points[list(base)] for _, first, base, _ in live])
+    clouds = _stack([stacks[b][0] for b, *_ in live]), _stack([stacks[b][1] for b, *_ in live])
+    nearest, ok, carried = _carried(references, clouds, body)
+    total = carried.shape[1]
+    parts, starts = [], []
+    at = 0
+    for j, (_, first, _, others) in enumerate(live):
+        starts.append(at)
+        if not ok[j, 0]:
+            continue
+        parts += [first.points[np.array(others, dtype=np.intp).reshape(-1, m)], carried[j],
+                  _mean(carried[j][ok[j]])[None]]  # fmt: skip
+        at += len(others) + total + 1
+    if not parts:
+        return out
+    fit = rot, trans, res, problems = _fit(body, np.concatenate(parts))
+    for j, (b, first, base, others) in enumerate(live):
+        if not ok[j, 0]:
+            continue
+        at = starts[j] + len(others)  # frame 0's row of the base labelling
+        try:
+            reference = _decide(_Frame(first.points, [*others, base]), body, fit,
+                                [*range(starts[j], at), at])  # fmt: skip
+        except MarkersInvalid:
+            continue
+        if reference.indices != base:
+            continue  # another labelling won: the general path
+        window = out[b][0]
+        passed = ok[j] & problems.passed[at:at + total]
+        window.points[passed] = carried[j][passed]
+        window.indices[passed] = nearest[j][passed]
+        window.labelled |= passed
+        end = at + total
+        included = tuple(range(total)) if ok[j].all() else tuple(np.flatnonzero(ok[j]).tolist())
+        out[b] = (window, (rot[end], trans[end], res[end], problems[end]), included)
+    return out
 
 
-def _average(window: _Window, body: Body, need: int) -> Averaged:
+def _average(window: _Window, body: Body, need: int) -> tuple[
+        FloatArray, tuple[int, ...], tuple[RejectedFrame, ...], tuple[tuple[int, ...], ...]]:
+    """The mean of the frames that agree: `(points, used, rejected, consumed)` as in
+    `Averaged`; raises MarkersInvalid when too few label or agree."""
     total = len(window.labelled)
     failures = [RejectedFrame(k, r) for k, r in sorted(window.failures.items())]
     good = np.flatnonzero(window.labelled)
@@ -815,24 +910,18 @@ def _average(window: _Window, body: Body, need: int) -> Averaged:
     consumed: list[tuple[int, ...]] = [()] * total
     for k, idx in zip(used, window.indices[used].tolist(), strict=True):
         consumed[k] = tuple(idx)
-    return Averaged(
-        labels=body.labels,
-        points=_mean(pts[agree]),
-        used=tuple(used),
-        frames_total=total,
-        rejected=tuple(rejected),
-        consumed=tuple(consumed),
-        second_bodies=tuple(sorted(window.second_bodies)),
-    )
+    return _mean(pts[agree]), tuple(used), tuple(rejected), tuple(consumed)
 
 
 # --- what is left: a second copy of the body? -------------------------------------------
 
 
 def _leftovers(frames: Sequence[ArrayLike], stacked: tuple[FloatArray, BoolArray] | None,
-               avg: Averaged) -> Leftovers:  # fmt: skip
-    """What is left of the frames `avg` used once its points are taken out."""
-    used = list(avg.used)
+               frames_used: tuple[int, ...], indices: IntArray,
+               second_bodies: tuple[int, ...]) -> Leftovers:  # fmt: skip
+    """What is left of the frames used once the body's points (`indices` (K, M) of each
+    frame) are taken out."""
+    used = list(frames_used)
     if stacked is not None:
         cloud = stacked[0][used]  # a copy (NaN padding)
     else:  # frames of different forms: the used ones are valid (N, 3) point lists
@@ -840,10 +929,8 @@ def _leftovers(frames: Sequence[ArrayLike], stacked: tuple[FloatArray, BoolArray
         cloud = np.full((len(parts), max(len(p) for p in parts), 3), np.nan)
         for row, p in enumerate(parts):
             cloud[row, : len(p)] = p
-    rows = [r for r, k in enumerate(used) for _ in avg.consumed[k]]
-    cols = [i for k in used for i in avg.consumed[k]]
-    cloud[rows, cols] = np.nan
-    return Leftovers(avg.used, cloud, avg.second_bodies)
+    cloud[np.arange(len(used))[:, None], indices[used]] = np.nan
+    return Leftovers(frames_used, cloud, second_bodies)
 
 
 def _whole_copy(points: FloatArray, body: Body) -> str | None:
@@ -882,8 +969,8 @@ def second_instance(leftovers: Leftovers, body: Body) -> str | None:
     dm = body.pair_distances
     reach = body.radius + tol
     cloud = leftovers.points
-    if cloud.shape[1] < 2:
-        return None
+    if min(cloud.shape[:2]) == 0 or np.count_nonzero(~np.isnan(cloud[..., 0]), axis=-1).max() < 2:
+        return None  # no frame has two points left
     if area is not None:  # too far from the area to be part of a body inside it
         far = ~(area.distance(cloud) <= reach)
         cloud = np.where(far[..., None], np.nan, cloud)

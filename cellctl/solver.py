@@ -28,7 +28,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from cellctl.config import CellConfig, Limits, MarkerModel, Recipe, SolverConfig, ToolConfig
-from cellctl.faults import CalibrationInvalid, MarkersInvalid, OutOfLimits
+from cellctl.faults import CalibrationInvalid, CellFault, MarkersInvalid, OutOfLimits
 from cellctl.labelling import (
     Averaged,
     Body,
@@ -37,6 +37,7 @@ from cellctl.labelling import (
     Region,
     RejectedFrame,
     fit_checked,
+    label_bodies,
     label_body,
     label_frame,
     second_instance,
@@ -68,6 +69,7 @@ __all__ = [
     "register_batch",
     "resolve_batch",
     "solve_cycle",
+    "solve_cycles",
     "tool_target",
 ]
 
@@ -115,20 +117,26 @@ def tool_target(recipe: Recipe, tool: ToolConfig) -> Transform:
     # T_VP* = [Rz(yaw), (ox, oy, H)] and T_RP^-1 = [I, (0, 0, hp + hf)]; Rz keeps z, so
     # the product is [Rz(yaw), (ox, oy, H + hp + hf)] (a test pins it to the composition)
     lift = recipe.height + recipe.plate_thickness + tool.flange_thickness
-    return Transform(rot_z(math.radians(recipe.yaw_deg)),
-                     np.array([recipe.offset_x, recipe.offset_y, lift]))  # fmt: skip
+    return _tool_target(recipe.yaw_deg, recipe.offset_x, recipe.offset_y, lift)
+
+
+@functools.lru_cache(maxsize=256)
+def _tool_target(yaw_deg: float, offset_x: float, offset_y: float, lift: float) -> Transform:
+    """Remembered: a Transform is immutable, and a cell has a few recipes."""
+    return Transform(rot_z(math.radians(yaw_deg)), np.array([offset_x, offset_y, lift]))
 
 
 def check_limits(motion: Transform, limits: Limits) -> None:
     """Raise OutOfLimits naming the first soft limit the motion T_R0R* leaves."""
+    translation = motion.translation.tolist()
     for axis, value, (lo, hi) in zip(
-        "xyz", motion.translation, (limits.x, limits.y, limits.z), strict=True
+        "xyz", translation, (limits.x, limits.y, limits.z), strict=True
     ):
         if not lo <= value <= hi:
             raise OutOfLimits(
                 f"motion {axis} = {value:.1f} mm is outside limits.{axis} [{lo}, {hi}]"
             )
-    dist = float(np.linalg.norm(motion.translation))
+    dist = math.hypot(*translation)
     if not dist <= limits.max_translation:
         raise OutOfLimits(
             f"motion translation {dist:.1f} mm exceeds limits.max_translation "
@@ -200,11 +208,12 @@ def _registered(avg: Averaged, body: Body, cfg: SolverConfig) -> Measurement:
     if order is not None:
         pose, in_roles = register(body.model[order], avg.points[order], cfg.method)
         residuals[order] = in_roles
+    values = residuals.tolist()
     return Measurement(
         pose=pose,
         labels=labels,
-        residuals_mm=dict(zip(labels, residuals.tolist(), strict=True)),
-        rms_mm=float(np.sqrt(np.mean(residuals**2))),
+        residuals_mm=dict(zip(labels, values, strict=True)),
+        rms_mm=math.sqrt(sum(v * v for v in values) / len(values)),
         used=avg.used,
         frames_total=avg.frames_total,
         mean_markers={
@@ -530,9 +539,34 @@ def solve_cycle(
     SolutionOutOfLimits (an OutOfLimits).
     """
     calibration.check_matches(cfg)
-    area = work_region(cfg, calibration)
-    body = Body.of(recipe.markers, cfg.solver, recipe.tolerance, area)
-    avg = label_body(frames, body)
+    body = Body.of(recipe.markers, cfg.solver, recipe.tolerance, work_region(cfg, calibration))
+    return _solved(label_body(frames, body), body, recipe, calibration, cfg)
+
+
+def solve_cycles(windows: Sequence[Sequence[ArrayLike]], recipe: Recipe,
+                 calibration: Calibration, cfg: CellConfig) -> list[CycleSolution | CellFault]:
+    """`solve_cycle` of each window, its solution or the fault it raises: the same answers,
+    the windows labelled together (`label_bodies`), for replay --full."""
+    try:
+        calibration.check_matches(cfg)
+    except CalibrationInvalid as fault:
+        return [fault] * len(windows)
+    body = Body.of(recipe.markers, cfg.solver, recipe.tolerance, work_region(cfg, calibration))
+    out: list[CycleSolution | CellFault] = []
+    for avg in label_bodies(windows, body):
+        try:
+            if isinstance(avg, MarkersInvalid):
+                raise avg
+            out.append(_solved(avg, body, recipe, calibration, cfg))
+        except CellFault as fault:
+            out.append(fault)
+    return out
+
+
+def _solved(avg: Averaged, body: Body, recipe: Recipe, calibration: Calibration,
+            cfg: CellConfig) -> CycleSolution:  # fmt: skip
+    """The rest of `solve_cycle` once the casting is labelled: the second-casting check,
+    registration, the chain and the limits."""
     ambiguous = second_instance(avg.leftovers, body)
     if ambiguous is not None:
         raise MarkersInvalid(ambiguous)
@@ -564,8 +598,9 @@ def motions_batch(
     t0 = np.asarray(translation_CR0, dtype=float)
     r_cv = np.asarray(rotation_CV, dtype=float)
     t_cv = np.asarray(translation_CV, dtype=float)
-    rotation = np.swapaxes(r0, -1, -2) @ r_cv @ T_VR.rotation
-    translation = np.einsum("...ji,...j->...i", r0, r_cv @ T_VR.translation + t_cv - t0)
+    r0_t = np.swapaxes(r0, -1, -2)
+    rotation = r0_t @ r_cv @ T_VR.rotation
+    translation = (r0_t @ (r_cv @ T_VR.translation + t_cv - t0)[..., None])[..., 0]
     return rotation, translation
 
 

@@ -15,6 +15,7 @@ The conventions and their singularities are written once, batched, in
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -23,14 +24,14 @@ from numpy.typing import ArrayLike
 
 from cellctl.transform_batch import (
     FloatArray,
-    matrices_from_oat,
     matrices_from_rpy,
-    oat_angles,
-    rotation_angles_deg,
+    matrix_from_oat_one,
+    oat_angles_one,
+    rotation_angle_one_deg,
     rotations_x,
     rotations_y,
     rotations_z,
-    rpy_angles,
+    rpy_angles_one,
 )
 
 
@@ -73,7 +74,7 @@ def rot_z(angle_rad: float) -> FloatArray:
 
 def rotation_angle_deg(rotation: ArrayLike) -> float:
     """Angle of one rotation matrix in degrees, [0, 180]."""
-    return float(rotation_angles_deg(rotation))
+    return rotation_angle_one_deg(rotation)
 
 
 @dataclass(frozen=True, eq=False)
@@ -108,7 +109,7 @@ class Transform:
     @classmethod
     def from_oat(cls, x: float, y: float, z: float, o: float, a: float, t: float) -> Transform:
         """From Kawasaki `TRANS(x, y, z, o, a, t)` (mm, degrees)."""
-        return cls(matrices_from_oat((o, a, t)), np.array([x, y, z], dtype=float))
+        return cls(matrix_from_oat_one(o, a, t), np.array([x, y, z], dtype=float))
 
     @classmethod
     def from_rpy(
@@ -142,22 +143,20 @@ class Transform:
 
     def to_oat(self) -> Oat:
         """As Kawasaki `TRANS(x, y, z, o, a, t)`; A in [0, 180], O and T in (-180, 180]."""
-        o, a, t = (float(v) for v in oat_angles(self.rotation))
-        x, y, z = (float(v) for v in self.translation)
-        return Oat(x, y, z, o, a, t)
+        x, y, z = self.translation.tolist()
+        return Oat(x, y, z, *oat_angles_one(self.rotation))
 
     def to_rpy(self) -> Rpy:
         """As roll-pitch-yaw ZYX; pitch in [-90, 90], roll and yaw in (-180, 180]."""
-        roll, pitch, yaw = (float(v) for v in rpy_angles(self.rotation))
-        x, y, z = (float(v) for v in self.translation)
-        return Rpy(x, y, z, roll, pitch, yaw)
+        x, y, z = self.translation.tolist()
+        return Rpy(x, y, z, *rpy_angles_one(self.rotation))
 
     def rotation_angle_deg(self) -> float:
         return rotation_angle_deg(self.rotation)
 
     def distance_to(self, other: Transform) -> tuple[float, float]:
         """(translation distance in mm, rotation angle between them in degrees)."""
-        dt = float(np.linalg.norm(self.translation - other.translation))
+        dt = math.dist(self.translation.tolist(), other.translation.tolist())
         return dt, rotation_angle_deg(self.rotation.T @ other.rotation)
 
     def to_list(self) -> list[list[float]]:
