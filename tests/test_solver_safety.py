@@ -340,8 +340,9 @@ def _same_answer(alone: Any, together: Any) -> None:
         return
     assert not isinstance(together, CellFault), together
     np.testing.assert_allclose(together.motion.matrix(), alone.motion.matrix(), atol=1e-9)
-    assert together.used == alone.used and together.rejected == alone.rejected
-    assert together.labels == alone.labels
+    assert together.casting.used == alone.casting.used
+    assert together.casting.rejected == alone.casting.rejected
+    assert together.casting.labels == alone.casting.labels
 
 
 def test_windows_solved_together_give_each_its_own_answer() -> None:
