@@ -36,7 +36,7 @@ from cellctl.record.payloads import FaultInfo
 from cellctl.record.reader import ReadReport, RecordingReader
 from cellctl.record.recover import recovered_from
 from cellctl.record.rotation import FILE_SUFFIX, recording_files
-from cellctl.record.schemas import CYCLE, RUN_METADATA
+from cellctl.record.schemas import RUN_METADATA
 
 _BATCH = 512
 _NICE = 10  #: added to the niceness of replay's worker processes
@@ -264,11 +264,10 @@ def _read(paths: Sequence[Path], filters: Filters | None, full: bool,
             verify_pending()
 
     feed = assembler.feed
-    chained = chain_audit.CHAINED_TOPICS
     for index, path in enumerate(paths, first):
-        reader = RecordingReader(path, topics=TOPICS | chain_audit.TOPICS)
+        trail = chain_audit.FileTrail(path)  # the reader refolds the chain into it
+        reader = RecordingReader(path, topics=TOPICS, chain=trail)
         started = False
-        trail = chain_audit.FileTrail(path, None)
         try:
             for batch in reader.batches():  # a chunk at a time: a cycle's messages, mostly
                 if not started:  # metadata records precede the first message
@@ -276,16 +275,9 @@ def _read(paths: Sequence[Path], filters: Filters | None, full: bool,
                     assembler.start_file(contexts[path])
                     calibrated_first = calibrated_first or (
                         index == first and assembler.active_calibration is not None)
-                    trail = chain_audit.FileTrail(path, _run_record(reader))
+                    trail.begin(_run_record(reader))
                     started = True
-                fold = trail.fold
                 for msg in batch:
-                    if msg.topic in chained:
-                        fold(msg.topic, msg.log_time, msg.data)
-                    elif msg.topic == CYCLE:
-                        trail.seal(msg)
-                    if msg.topic not in TOPICS:
-                        continue
                     try:
                         ended = feed(msg)
                     except (ValueError, KeyError, TypeError) as err:
@@ -300,9 +292,8 @@ def _read(paths: Sequence[Path], filters: Filters | None, full: bool,
             reader.report.problem(f"read failed: {err.strerror or err}")
         if not started:  # no message of the audit's topics: the metadata still says what it is
             contexts[path] = _context(path, reader, problems)
+            trail.begin(_run_record(reader))
         reports.append(reader.report)
-        if not started:
-            trail = chain_audit.FileTrail(path, _run_record(reader))
         trail.finish(reader.metadata)
         trails.append(trail)
     take(assembler.finish())

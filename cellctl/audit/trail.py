@@ -17,9 +17,7 @@ from pathlib import Path
 
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
 
-from cellctl.record import schemas
 from cellctl.record.chain import (
-    CHAINED_TOPICS,
     GENESIS,
     Break,
     Digest,
@@ -29,38 +27,36 @@ from cellctl.record.chain import (
     read_pruned,
     read_tail,
 )
-from cellctl.record.reader import RecordedMessage
 from cellctl.record.trail import HEAD_RECORD, PRUNED_RECORD, TAIL_RECORD, key_id, signature_ok
-
-#: what replay reads for the chain besides the cycle topics
-TOPICS = CHAINED_TOPICS | {schemas.CYCLE}
 
 
 class FileTrail:
-    """One file's chain as read back: every message of `TOPICS` in file order, to `fold`
-    (a chained topic's) or `seal` (a summary)."""
+    """One file's chain as read back: a reader refolds its chained messages into `digest`
+    and hands it each summary to `seal`, in file order (cellctl.record.reader.ChainFold);
+    `begin` takes the file's run record (the link it continues from), `finish` the rest of
+    its metadata."""
 
-    def __init__(self, path: Path, run: Mapping[str, str] | None) -> None:
+    def __init__(self, path: Path, run: Mapping[str, str] | None = None) -> None:
         self.path = path
-        self.previous = (run or {}).get("chain_previous")  #: None: a file without the chain
-        self.previous_file = (run or {}).get("chain_previous_file") or (
-            run or {}).get("previous_file", "")
-        self.resumed = (run or {}).get("chain_resumed", "")
         self.links: list[Link] = []
         self.heads: list[dict[str, str]] = []
         self.pruned: list[dict[str, str]] = []  #: the retention entries recorded in it
         self.unchained = 0  #: summaries without a chain field
         #: messages after the last link, in a file that did not close (a crash): not chained
         self.loose = 0
-        self._digest = Digest()
+        self.digest = Digest()  #: the fold of the chained messages since the last summary
+        self.begin(run)
 
-    def fold(self, topic: str, log_time: int, data: bytes) -> None:
-        """A message on a chained topic (CHAINED_TOPICS), in file order."""
-        self._digest.add(topic, log_time, data)
+    def begin(self, run: Mapping[str, str] | None) -> None:
+        """The file's run record (None: a file without the chain)."""
+        self.previous = (run or {}).get("chain_previous")  #: None: a file without the chain
+        self.previous_file = (run or {}).get("chain_previous_file") or (
+            run or {}).get("previous_file", "")
+        self.resumed = (run or {}).get("chain_resumed", "")
 
-    def seal(self, msg: RecordedMessage) -> None:
-        """A cycle summary: the link it seals."""
-        link = read_link(msg.data, self._digest)
+    def seal(self, data: bytes) -> None:
+        """A cycle summary (its bytes as recorded): the link it seals."""
+        link = read_link(data, self.digest)
         if link is None:
             self.unchained += 1
         else:
@@ -74,9 +70,9 @@ class FileTrail:
         self.heads = [data for name, data in metadata if name == HEAD_RECORD]
         tail = next((data for name, data in metadata if name == TAIL_RECORD), None)
         if tail is not None:
-            self.links.append(read_tail(self.path.name, tail, self._digest))
-        elif self._digest.count and self.previous is not None:
-            self.loose = self._digest.count
+            self.links.append(read_tail(self.path.name, tail, self.digest))
+        elif self.digest.count and self.previous is not None:
+            self.loose = self.digest.count
 
     @property
     def last(self) -> str | None:

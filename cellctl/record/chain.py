@@ -58,32 +58,35 @@ class PrunedFile(TypedDict):
 
 class Digest:
     """The fold of the messages since the last seal: SHA-256 over, per message, its topic
-    (UTF-8), its log time and length (two little-endian u64) and its bytes. The parts are
-    kept and hashed in one go at `take` (a few us a cycle, where a hash update per part
-    costs a Python call each)."""
+    (UTF-8), its log time and length (two little-endian u64, `fold_head`) and its bytes. The
+    parts are kept and hashed in one go at `take` (a few us a cycle, where a hash update per
+    part costs a Python call each); a reader walking a file appends to `parts` itself
+    (cellctl.record.reader), as `add` would."""
 
-    __slots__ = ("_parts",)
+    __slots__ = ("parts",)
 
     def __init__(self) -> None:
-        self._parts: list[bytes] = []
+        #: per message folded: its topic, `fold_head(log time, length)` and its bytes
+        self.parts: list[bytes] = []
 
     def add(self, topic: str, log_time: int, data: bytes) -> None:
-        self._parts += (_TOPIC_BYTES.get(topic) or topic.encode(),
-                        _pack(log_time, len(data)), data)
+        self.parts += (_TOPIC_BYTES.get(topic) or topic.encode(),
+                       fold_head(log_time, len(data)), data)
 
     @property
     def count(self) -> int:
-        return len(self._parts) // 3
+        return len(self.parts) // 3
 
     def take(self) -> tuple[str, int]:
-        """The digest and count so far; starts over."""
-        found = hashlib.sha256(b"".join(self._parts)).hexdigest(), self.count
-        self._parts = []
+        """The digest and count so far; starts over (the same list, emptied)."""
+        found = hashlib.sha256(b"".join(self.parts)).hexdigest(), self.count
+        self.parts.clear()
         return found
 
 
 _TOPIC_BYTES = {topic: topic.encode() for topic in CHAINED_TOPICS}
-_pack = struct.Struct("<QQ").pack
+#: a folded message's log time and length, as hashed
+fold_head = struct.Struct("<QQ").pack
 
 
 def canonical(fields: Mapping[str, Any]) -> bytes:

@@ -16,7 +16,7 @@ from collections import Counter
 from collections.abc import Collection, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Any, NamedTuple
+from typing import IO, Any, NamedTuple, Protocol
 
 import zstandard
 from mcap.data_stream import ReadDataStream
@@ -33,6 +33,7 @@ from mcap.records import (
 )
 
 from cellctl.record import schemas
+from cellctl.record.chain import CHAINED_TOPICS, Digest, fold_head
 from cellctl.record.metadata import RunMetadata
 from cellctl.record.payloads import loads
 
@@ -65,6 +66,17 @@ class RecordedMessage(NamedTuple):
         """The message decoded as JSON, unchecked (a topic's Codec decodes it typed);
         ValueError when it is not JSON."""
         return loads(self.data)
+
+
+class ChainFold(Protocol):
+    """Where a reader refolds the hash chain as it walks (cellctl.audit.trail.FileTrail):
+    every message on a chained topic goes into `digest` in file order, and each cycle
+    summary to `seal` at its place among them."""
+
+    @property
+    def digest(self) -> Digest: ...
+
+    def seal(self, data: bytes) -> None: ...
 
 
 @dataclass(frozen=True)
@@ -120,18 +132,24 @@ class RecordingReader:
     `topics` limits the messages delivered (the others are skipped before any
     copy or decode). After iteration, `report`, `metadata` and `channels` say
     what the file held. `batches()` gives the same messages a chunk at a time
-    (one list per chunk), for readers that go through millions of them.
+    (one list per chunk), for readers that go through millions of them. With
+    `chain`, the walk also refolds the hash chain into it, whatever `topics` says,
+    without building a message object for a message only the chain reads.
     """
 
-    def __init__(self, path: str | Path, topics: Collection[str] | None = None) -> None:
+    def __init__(self, path: str | Path, topics: Collection[str] | None = None,
+                 chain: ChainFold | None = None) -> None:
         self.path = Path(path)
         self.topics = None if topics is None else frozenset(topics)
+        self.chain = chain
         self.report = ReadReport(self.path)
         self.metadata: list[tuple[str, dict[str, str]]] = []
         self.channels: dict[int, ChannelInfo] = {}
         self.library = ""
         self._schemas: dict[int, Schema] = {}
         self._wanted: dict[int, str | None] = {}  # channel id -> topic, None when filtered
+        self._folded: dict[int, bytes] = {}  # chained channel id -> its topic, as hashed
+        self._sealing: set[int] = set()  # the channel ids of the cycle summaries
         self._unknown_channels: Counter[int] = Counter()
 
     def run_metadata(self) -> RunMetadata | None:
@@ -295,13 +313,19 @@ class RecordingReader:
 
     def _messages(self, data: bytes, offset: int, out: list[RecordedMessage]) -> None:
         """The messages in a run of records, appended to `out` (schema and channel records
-        taken in on the way).
+        taken in on the way), the chained ones folded into `self.chain` on the way.
 
-        The hot loop of every replay: one unpack gives a message's record header and its own.
+        The hot loop of every replay: one unpack gives a message's record header and its own;
+        a message is sliced only when delivered or folded, and built (as a plain tuple: a
+        NamedTuple's own constructor is a Python call) only when delivered.
         """
         wanted, report, append = self._wanted, self.report, out.append
         unpack, message, message_op, head = (_MESSAGE_RECORD.unpack_from, RecordedMessage,
                                              _MESSAGE_OP, _MESSAGE_HEAD)
+        new = tuple.__new__
+        folded, sealing = self._folded, self._sealing
+        if self.chain is not None:
+            parts, seal, pack_head = self.chain.digest.parts, self.chain.seal, fold_head
         counts: dict[int, int] = {}
         first, last = _NO_TIME, -1
         pos, end = 0, len(data)
@@ -327,8 +351,16 @@ class RecordingReader:
                     if log_time > last:
                         last = log_time
                     topic = wanted.get(channel_id)
+                    chained = folded.get(channel_id)
+                    if topic is None and chained is None and channel_id not in sealing:
+                        continue
+                    body = data[start + head:pos]
+                    if chained is not None:
+                        parts += (chained, pack_head(log_time, length - head), body)
+                    elif channel_id in sealing:
+                        seal(body)
                     if topic is not None:
-                        append(message(topic, log_time, sequence, data[start + head:pos]))
+                        append(new(message, (topic, log_time, sequence, body)))
                 elif opcode == Opcode.SCHEMA:
                     self._add_schema(Schema.read(_stream(data[start:pos])))
                 elif opcode == Opcode.CHANNEL:
@@ -359,6 +391,12 @@ class RecordingReader:
         )
         wanted = self.topics is None or channel.topic in self.topics
         self._wanted[channel.id] = channel.topic if wanted else None
+        self._folded.pop(channel.id, None)
+        self._sealing.discard(channel.id)
+        if self.chain is not None and channel.topic in CHAINED_TOPICS:
+            self._folded[channel.id] = channel.topic.encode()
+        elif self.chain is not None and channel.topic == schemas.CYCLE:
+            self._sealing.add(channel.id)
 
 
 _CHUNK_HEAD = struct.Struct("<QQQII")  # start and end time, uncompressed size and crc, ...
