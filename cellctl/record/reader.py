@@ -20,13 +20,12 @@ from typing import IO, Any, NamedTuple, Protocol
 
 import zstandard
 from mcap.data_stream import ReadDataStream
-from mcap.exceptions import McapError
+from mcap.exceptions import EndOfFile, McapError
 from mcap.opcode import Opcode
 from mcap.records import (
     Channel,
     Footer,
     Header,
-    Metadata,
     Schema,
     Statistics,
     SummaryOffset,
@@ -238,7 +237,8 @@ class RecordingReader:
                 report.end = (f"{Opcode(opcode).name} record at offset {offset} is cut short "
                               f"({length} bytes announced, {size - offset - 9} in the file)")
                 return
-            buf, pos = window.get(offset, 9 + length)  # the whole record, in memory
+            if pos + 9 + length > len(buf):
+                buf, pos = window.get(offset, 9 + length)  # the whole record, in memory
             body, stop = pos + 9, pos + 9 + length
             if len(buf) < stop:
                 report.end = f"file shrank while being read, at offset {offset}"
@@ -304,8 +304,7 @@ class RecordingReader:
         elif opcode == Opcode.CHANNEL:
             self._add_channel(Channel.read(_stream(body)))
         elif opcode == Opcode.METADATA:
-            record = Metadata.read(_stream(body))
-            self.metadata.append((record.name, record.metadata))
+            self.metadata.append(_metadata_record(body))
         elif opcode == Opcode.HEADER:
             self.library = Header.read(_stream(body)).library
         elif opcode == Opcode.FOOTER:
@@ -523,6 +522,44 @@ def _iter_records(data: bytes) -> Iterator[tuple[int, bytes]]:
             raise ValueError("record runs past the end")
         yield opcode, data[pos + 9 : pos + 9 + length]
         pos += 9 + length
+
+
+def _metadata_record(body: bytes) -> tuple[str, dict[str, str]]:
+    """A metadata record's name and map, read as mcap's `Metadata.read` reads them (a
+    string cut short by the record's end is kept short; EndOfFile where nothing is left)
+    without its stream object and calls per field: a recording holds one per chain head."""
+    name, pos = _string(body, 0)
+    if pos >= len(body):
+        raise EndOfFile()
+    (length,) = _unpack_u32(body, pos)
+    pos += 4
+    end, size, unpack = pos + length, len(body), _unpack_u32
+    strings: list[str] = []
+    while pos < end or len(strings) % 2:  # keys and values; a key's value, past the end too
+        if pos >= size:
+            raise EndOfFile()
+        (length,) = unpack(body, pos)
+        pos += 4
+        text = body[pos:pos + length]
+        if length and not text:
+            raise EndOfFile()
+        strings.append(str(text, "utf-8"))
+        pos += len(text)
+    return name, dict(zip(strings[::2], strings[1::2], strict=True))
+
+
+_unpack_u32 = struct.Struct("<I").unpack_from
+
+
+def _string(body: bytes, pos: int) -> tuple[str, int]:
+    """The string at `pos` and the position after it, as mcap reads one."""
+    if pos >= len(body):
+        raise EndOfFile()
+    (length,) = _unpack_u32(body, pos)
+    text = body[pos + 4:pos + 4 + length]
+    if length and not text:
+        raise EndOfFile()
+    return str(text, "utf-8"), pos + 4 + len(text)
 
 
 def _stream(body: bytes) -> ReadDataStream:
