@@ -230,6 +230,25 @@ def parallel_replay(log_dir: Path, cycles: int, jobs: int, files: int = 8) -> No
           f"(bare mcap read of the files: {bare:.2f} s, one process)")
 
 
+def replay_rate(paths: list[Path]) -> None:
+    """Replay `paths` 3 times (median) beside a bare mcap read of the same files."""
+    reads = [bare_read(p) for p in paths]
+    bare, messages = sum(r[0] for r in reads), sum(r[1] for r in reads)
+    times, cpu = [], []
+    for _ in range(3):
+        t0, c0 = time.perf_counter(), time.process_time()
+        result = replay(paths)
+        times.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+        assert result.ok, result.problems
+    dt, n = statistics.median(times), len(result.rows)
+    print(f"replay: {n} cycles verified in {dt:.2f} s = {n / dt:.0f} cycles/s, median of 3 "
+          f"({n / max(times):.0f}-{n / min(times):.0f}; target >= 2000/s; CPU "
+          f"{statistics.median(cpu):.2f} s); {dict(result.counts)}")
+    print(f"bare mcap read of the same files: {messages} messages in {bare:.2f} s; "
+          f"replay / bare read = {dt / bare:.2f}")
+
+
 def report_time(paths: list[Path]) -> None:
     import matplotlib
 
@@ -250,13 +269,15 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--cycles", type=int, default=10_000)
     parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
-    parser.add_argument("--only", choices=("parallel", "report"),
+    parser.add_argument("--only", choices=("replay", "parallel", "report"),
                         help="only this part (the others take minutes)")
     args = parser.parse_args()
     if args.only:
         with tempfile.TemporaryDirectory() as tmp:
             if args.only == "parallel":
                 parallel_replay(Path(tmp), args.cycles, args.jobs)
+            elif args.only == "replay":
+                replay_rate(expand_paths([make_cycles(Path(tmp), args.cycles).parent]))
             else:
                 report_time(expand_paths([make_cycles(Path(tmp), args.cycles).parent]))
         return
@@ -275,20 +296,7 @@ def main() -> None:
         print(f"recorded {args.cycles} solved cycles in {time.perf_counter() - t0:.1f} s "
               f"({sum(p.stat().st_size for p in paths) / 1e6:.1f} MB in {len(paths)} files: "
               "recording.split_chunks splits them)")
-        reads = [bare_read(p) for p in paths]
-        bare, messages = sum(r[0] for r in reads), sum(r[1] for r in reads)
-        times = []
-        for _ in range(3):
-            t0 = time.perf_counter()
-            result = replay(paths)
-            times.append(time.perf_counter() - t0)
-            assert result.ok, result.problems
-        dt, n = statistics.median(times), len(result.rows)
-        print(f"replay: {n} cycles verified in {dt:.2f} s = {n / dt:.0f} cycles/s, median of 3 "
-              f"({n / max(times):.0f}-{n / min(times):.0f}; target >= 2000/s); "
-              f"{dict(result.counts)}")
-        print(f"bare mcap read of the same files: {messages} messages in {bare:.2f} s; "
-              f"replay / bare read = {dt / bare:.2f}")
+        replay_rate(paths)
         sample = root / "sample"
         small = make_cycles(sample, min(1000, args.cycles))
         t0 = time.perf_counter()
