@@ -12,6 +12,7 @@ by itself.
 from __future__ import annotations
 
 import csv
+import gc
 import io
 import itertools
 import json
@@ -19,8 +20,9 @@ import math
 import multiprocessing
 import os
 from collections import Counter
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
@@ -39,6 +41,8 @@ from cellctl.record.rotation import FILE_SUFFIX, recording_files
 from cellctl.record.schemas import RUN_METADATA
 
 _BATCH = 512
+#: the cyclic collector's first threshold while replay reads (the default is 700)
+_GC_THRESHOLD = 10_000
 _NICE = 10  #: added to the niceness of replay's worker processes
 _RESULT_WIDTH = 60
 
@@ -240,8 +244,28 @@ class _Part:
     trails: list[chain_audit.FileTrail]  #: each file's chain as read back, in file order
 
 
+@contextmanager
+def _collecting_less() -> Iterator[None]:
+    """Fewer runs of the cyclic collector while replay reads: it keeps a batch of cycles'
+    decoded messages (tens of thousands of containers) alive until they are verified and
+    frees them by reference count, and a collection every 700 allocations only traverses
+    them again and again (a fifth of a replay's time)."""
+    before = gc.get_threshold()
+    gc.set_threshold(max(before[0], _GC_THRESHOLD), *before[1:])
+    try:
+        yield
+    finally:
+        gc.set_threshold(*before)
+
+
 def _read(paths: Sequence[Path], filters: Filters | None, full: bool,
           progress: Progress | None, first: int = 0, total: int = 0) -> _Part:
+    with _collecting_less():
+        return _read_files(paths, filters, full, progress, first, total)
+
+
+def _read_files(paths: Sequence[Path], filters: Filters | None, full: bool,
+                progress: Progress | None, first: int, total: int) -> _Part:
     keep = (filters or Filters()).keep
     verifier = Verifier(full=full)
     assembler = Assembler()
