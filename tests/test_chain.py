@@ -23,10 +23,12 @@ from mcap.writer import CompressionType, Writer
 from synthetic import SyntheticCell, example_config
 
 from cellctl.audit.replay import replay, totals
+from cellctl.audit.trail import FileTrail
 from cellctl.audit.verify import FAILING
 from cellctl.cli import main
 from cellctl.record import Recorder, RunMetadata, chain, schemas
 from cellctl.record.payloads import encode, loads
+from cellctl.record.reader import RecordingReader
 from cellctl.record.rotation import recording_files
 from cellctl.record.trail import (
     HEAD_RECORD,
@@ -166,6 +168,48 @@ def test_a_changed_byte_with_its_crc_recomputed_only_the_chain_catches(
     assert not any(r.verdict in FAILING for r in result.rows)  # the cycle re-verifies
     assert not result.ok
     assert "its messages were changed" in result.chain.cycles["c000002"]
+
+
+@pytest.mark.parametrize("topic", [schemas.PLC_IN, schemas.PLC_OUT, schemas.ROBOT_LINES,
+                                   schemas.MOCAP])
+def test_a_digit_changed_in_a_message_with_its_crc_recomputed_is_caught(
+        logs: tuple[Path, Path], tmp_path: Path, topic: str) -> None:
+    """Replay folds /plc/in and /plc/out straight from the chunk (no message object is built
+    for them): a payload byte changed there is caught as surely as in a decoded topic."""
+    first, _second = copy_dir(logs[0], tmp_path / "logs")
+
+    def edit(msgs: list[Msg]) -> list[Msg]:
+        _lo, hi = spans(msgs, "c000002")  # the /plc/in of a cycle comes before its START
+        i = next(i for i in range(hi - 1, 0, -1) if msgs[i][0] == topic)
+        name, t, seq, data = msgs[i]
+        at = next(n for n in range(len(data) - 1, 0, -1) if data[n:n + 1].isdigit())
+        digit = b"1" if data[at:at + 1] != b"1" else b"2"  # still JSON, still its shape
+        msgs[i] = (name, t, seq, data[:at] + digit + data[at + 1:])
+        return msgs
+    rewrite(first, edit)
+    result = replay(recording_files(tmp_path / "logs"))
+    assert not result.files[0].damaged and not result.problems  # every CRC is right
+    assert not result.ok
+    assert result.chain.cycles.keys() == {"c000002"}
+    assert "its messages were changed" in result.chain.cycles["c000002"]
+
+
+def test_the_chain_refolds_from_the_chunks_alone(logs: tuple[Path, Path]) -> None:
+    """A reader asked for no message at all still refolds every chained one (the links
+    verify), and reads the chain heads as mcap's own reader does."""
+    for path in recording_files(logs[0]):
+        trail = FileTrail(path)
+        reader = RecordingReader(path, topics=(), chain=trail)
+        assert list(reader) == []
+        trail.finish(reader.metadata)
+        assert [link.kind for link in trail.links] == ["cycle"] * 3 + ["tail"]
+        assert all(link.digest_ok and link.recomputed == link.hash for link in trail.links)
+        assert chain.check_links(trail.links, trail.links[0].previous) == []
+        assert sum(reader.report.topics[t] for t in chain.CHAINED_TOPICS) > 3 * 20
+        with open(path, "rb") as f:
+            expected = [(m.name, m.metadata) for m in make_reader(f).iter_metadata()]
+        assert reader.metadata == expected
+        assert [name for name, _ in expected].count(HEAD_RECORD) >= 1
 
 
 def test_two_reordered_cycles_are_detected(logs: tuple[Path, Path], tmp_path: Path) -> None:
