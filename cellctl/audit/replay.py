@@ -151,9 +151,16 @@ def _markers_seen(frames: list[Any]) -> str:
 
 
 def _replies(rx: list[str]) -> str:
-    words = Counter(line.split(" ", 1)[0] for line in rx if not line.startswith("ERR"))
+    words: dict[str, int] = {}  # a Counter's construction costs more than the few lines
+    errors = []
+    for line in rx:
+        if line.startswith("ERR"):
+            errors.append(line)
+        else:
+            word = line.split(" ", 1)[0]
+            words[word] = words.get(word, 0) + 1
     parts = [w if n == 1 else f"{w}x{n}" for w, n in words.items()]
-    return " ".join(parts + [line for line in rx if line.startswith("ERR")]) or "-"
+    return " ".join(parts + errors) or "-"
 
 
 def _fault_text(fault: FaultInfo | None) -> str:
