@@ -256,7 +256,8 @@ def _collecting_less() -> Iterator[None]:
     """Fewer runs of the cyclic collector while replay reads: it keeps a batch of cycles'
     decoded messages (tens of thousands of containers) alive until they are verified and
     frees them by reference count, and a collection every 700 allocations only traverses
-    them again and again (a fifth of a replay's time)."""
+    them again and again (measured: the collector's CPU in a replay about halved, from
+    some 15 % of it)."""
     before = gc.get_threshold()
     gc.set_threshold(max(before[0], _GC_THRESHOLD), *before[1:])
     try:
