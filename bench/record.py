@@ -305,6 +305,25 @@ def full_replay(log_dir: Path, cycles: int) -> Path:
     return path
 
 
+def replay_rate(paths: list[Path]) -> None:
+    """Replay `paths` 3 times (median) beside a bare mcap read of the same files."""
+    reads = [bare_read(p) for p in paths]
+    bare, messages = sum(r[0] for r in reads), sum(r[1] for r in reads)
+    times, cpu = [], []
+    for _ in range(3):
+        t0, c0 = time.perf_counter(), time.process_time()
+        result = replay(paths)
+        times.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+        assert result.ok, result.problems
+    dt, n = statistics.median(times), len(result.rows)
+    print(f"replay: {n} cycles verified in {dt:.2f} s = {n / dt:.0f} cycles/s, median of 3 "
+          f"({n / max(times):.0f}-{n / min(times):.0f}; target >= 2000/s; CPU "
+          f"{statistics.median(cpu):.2f} s); {dict(result.counts)}")
+    print(f"bare mcap read of the same files: {messages} messages in {bare:.2f} s; "
+          f"replay / bare read = {dt / bare:.2f}")
+
+
 def report_time(paths: list[Path]) -> None:
     import matplotlib
 
@@ -325,7 +344,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--cycles", type=int, default=10_000)
     parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
-    parser.add_argument("--only", choices=("parallel", "report", "chain", "full"),
+    parser.add_argument("--only", choices=("replay", "parallel", "report", "chain", "full"),
                         help="only this part (the others take minutes)")
     args = parser.parse_args()
     if args.only:
@@ -336,6 +355,8 @@ def main() -> None:
                 print_chain_cost(chain_cost(make_cycles(Path(tmp) / "r", 20), Path(tmp) / "key"))
             elif args.only == "full":
                 full_replay(Path(tmp), min(1000, args.cycles))
+            elif args.only == "replay":
+                replay_rate(expand_paths([make_cycles(Path(tmp), args.cycles).parent]))
             else:
                 report_time(expand_paths([make_cycles(Path(tmp), args.cycles).parent]))
         return
@@ -354,20 +375,7 @@ def main() -> None:
         print(f"recorded {args.cycles} solved cycles in {time.perf_counter() - t0:.1f} s "
               f"({sum(p.stat().st_size for p in paths) / 1e6:.1f} MB in {len(paths)} files: "
               "recording.split_chunks splits them)")
-        reads = [bare_read(p) for p in paths]
-        bare, messages = sum(r[0] for r in reads), sum(r[1] for r in reads)
-        times = []
-        for _ in range(3):
-            t0 = time.perf_counter()
-            result = replay(paths)
-            times.append(time.perf_counter() - t0)
-            assert result.ok, result.problems
-        dt, n = statistics.median(times), len(result.rows)
-        print(f"replay: {n} cycles verified in {dt:.2f} s = {n / dt:.0f} cycles/s, median of 3 "
-              f"({n / max(times):.0f}-{n / min(times):.0f}; target >= 2000/s); "
-              f"{dict(result.counts)}")
-        print(f"bare mcap read of the same files: {messages} messages in {bare:.2f} s; "
-              f"replay / bare read = {dt / bare:.2f}")
+        replay_rate(paths)
         small = full_replay(root / "sample", min(1000, args.cycles))
         print_chain_cost(chain_cost(small, root / "key.pem"))
         report_time(paths)

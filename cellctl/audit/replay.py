@@ -13,6 +13,7 @@ copy is read in its place, the original only for the chain and its read report.
 from __future__ import annotations
 
 import csv
+import gc
 import io
 import itertools
 import json
@@ -20,8 +21,9 @@ import math
 import multiprocessing
 import os
 from collections import Counter
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
@@ -37,9 +39,11 @@ from cellctl.record.payloads import FaultInfo
 from cellctl.record.reader import ReadReport, RecordingReader
 from cellctl.record.recover import copy_record, recovered_from
 from cellctl.record.rotation import FILE_SUFFIX, recording_files
-from cellctl.record.schemas import CYCLE, RUN_METADATA
+from cellctl.record.schemas import RUN_METADATA
 
 _BATCH = 512
+#: the cyclic collector's first threshold while replay reads (the default is 700)
+_GC_THRESHOLD = 10_000
 _NICE = 10  #: added to the niceness of replay's worker processes
 _RESULT_WIDTH = 60
 
@@ -150,9 +154,16 @@ def _markers_seen(frames: list[Any]) -> str:
 
 
 def _replies(rx: list[str]) -> str:
-    words = Counter(line.split(" ", 1)[0] for line in rx if not line.startswith("ERR"))
+    words: dict[str, int] = {}  # a Counter's construction costs more than the few lines
+    errors = []
+    for line in rx:
+        if line.startswith("ERR"):
+            errors.append(line)
+        else:
+            word = line.split(" ", 1)[0]
+            words[word] = words.get(word, 0) + 1
     parts = [w if n == 1 else f"{w}x{n}" for w, n in words.items()]
-    return " ".join(parts + [line for line in rx if line.startswith("ERR")]) or "-"
+    return " ".join(parts + errors) or "-"
 
 
 def _fault_text(fault: FaultInfo | None) -> str:
@@ -280,8 +291,29 @@ class _Part:
     trails: list[chain_audit.FileTrail]  #: each file's chain as read back, in file order
 
 
+@contextmanager
+def _collecting_less() -> Iterator[None]:
+    """Fewer runs of the cyclic collector while replay reads: it keeps a batch of cycles'
+    decoded messages (tens of thousands of containers) alive until they are verified and
+    frees them by reference count, and a collection every 700 allocations only traverses
+    them again and again (measured: the collector's CPU in a replay about halved, from
+    some 15 % of it)."""
+    before = gc.get_threshold()
+    gc.set_threshold(max(before[0], _GC_THRESHOLD), *before[1:])
+    try:
+        yield
+    finally:
+        gc.set_threshold(*before)
+
+
 def _read(paths: Sequence[Path], filters: Filters | None, full: bool,
           progress: Progress | None, first: int = 0, total: int = 0) -> _Part:
+    with _collecting_less():
+        return _read_files(paths, filters, full, progress, first, total)
+
+
+def _read_files(paths: Sequence[Path], filters: Filters | None, full: bool,
+                progress: Progress | None, first: int, total: int) -> _Part:
     keep = (filters or Filters()).keep
     verifier = Verifier(full=full)
     assembler = Assembler()
@@ -304,11 +336,10 @@ def _read(paths: Sequence[Path], filters: Filters | None, full: bool,
             verify_pending()
 
     feed = assembler.feed
-    chained = chain_audit.CHAINED_TOPICS
     for index, path in enumerate(paths, first):
-        reader = RecordingReader(path, topics=TOPICS | chain_audit.TOPICS)
+        trail = chain_audit.FileTrail(path)  # the reader refolds the chain into it
+        reader = RecordingReader(path, topics=TOPICS, chain=trail)
         started = False
-        trail = chain_audit.FileTrail(path, None)
         try:
             for batch in reader.batches():  # a chunk at a time: a cycle's messages, mostly
                 if not started:  # metadata records precede the first message
@@ -316,16 +347,9 @@ def _read(paths: Sequence[Path], filters: Filters | None, full: bool,
                     assembler.start_file(contexts[path])
                     calibrated_first = calibrated_first or (
                         index == first and assembler.active_calibration is not None)
-                    trail = chain_audit.FileTrail(path, _run_record(reader))
+                    trail.begin(_run_record(reader))
                     started = True
-                fold = trail.fold
                 for msg in batch:
-                    if msg.topic in chained:
-                        fold(msg.topic, msg.log_time, msg.data)
-                    elif msg.topic == CYCLE:
-                        trail.seal(msg)
-                    if msg.topic not in TOPICS:
-                        continue
                     try:
                         ended = feed(msg)
                     except (ValueError, KeyError, TypeError) as err:
@@ -340,9 +364,8 @@ def _read(paths: Sequence[Path], filters: Filters | None, full: bool,
             reader.report.problem(f"read failed: {err.strerror or err}")
         if not started:  # no message of the audit's topics: the metadata still says what it is
             contexts[path] = _context(path, reader, problems)
+            trail.begin(_run_record(reader))
         reports.append(reader.report)
-        if not started:
-            trail = chain_audit.FileTrail(path, _run_record(reader))
         trail.finish(reader.metadata)
         trails.append(trail)
     take(assembler.finish())

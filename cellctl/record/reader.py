@@ -16,23 +16,23 @@ from collections import Counter
 from collections.abc import Collection, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Any, NamedTuple
+from typing import IO, Any, NamedTuple, Protocol
 
 import zstandard
 from mcap.data_stream import ReadDataStream
-from mcap.exceptions import McapError
+from mcap.exceptions import EndOfFile, McapError
 from mcap.opcode import Opcode
 from mcap.records import (
     Channel,
     Footer,
     Header,
-    Metadata,
     Schema,
     Statistics,
     SummaryOffset,
 )
 
 from cellctl.record import schemas
+from cellctl.record.chain import CHAINED_TOPICS, Digest, pack_header
 from cellctl.record.metadata import RunMetadata
 from cellctl.record.payloads import loads
 
@@ -65,6 +65,17 @@ class RecordedMessage(NamedTuple):
         """The message decoded as JSON, unchecked (a topic's Codec decodes it typed);
         ValueError when it is not JSON."""
         return loads(self.data)
+
+
+class ChainFold(Protocol):
+    """Where a reader refolds the hash chain as it walks (cellctl.audit.trail.FileTrail):
+    every message on a chained topic goes into `digest` in file order, and each cycle
+    summary to `seal` at its place among them."""
+
+    @property
+    def digest(self) -> Digest: ...
+
+    def seal(self, data: bytes) -> None: ...
 
 
 @dataclass(frozen=True)
@@ -120,18 +131,24 @@ class RecordingReader:
     `topics` limits the messages delivered (the others are skipped before any
     copy or decode). After iteration, `report`, `metadata` and `channels` say
     what the file held. `batches()` gives the same messages a chunk at a time
-    (one list per chunk), for readers that go through millions of them.
+    (one list per chunk), for readers that go through millions of them. With
+    `chain`, the walk also refolds the hash chain into it, whatever `topics` says,
+    without building a message object for a message only the chain reads.
     """
 
-    def __init__(self, path: str | Path, topics: Collection[str] | None = None) -> None:
+    def __init__(self, path: str | Path, topics: Collection[str] | None = None,
+                 chain: ChainFold | None = None) -> None:
         self.path = Path(path)
         self.topics = None if topics is None else frozenset(topics)
+        self.chain = chain
         self.report = ReadReport(self.path)
         self.metadata: list[tuple[str, dict[str, str]]] = []
         self.channels: dict[int, ChannelInfo] = {}
         self.library = ""
         self._schemas: dict[int, Schema] = {}
         self._wanted: dict[int, str | None] = {}  # channel id -> topic, None when filtered
+        self._folded: dict[int, bytes] = {}  # chained channel id -> its topic, as hashed
+        self._sealing: set[int] = set()  # the channel ids of the cycle summaries
         self._unknown_channels: Counter[int] = Counter()
 
     def run_metadata(self) -> RunMetadata | None:
@@ -220,7 +237,8 @@ class RecordingReader:
                 report.end = (f"{Opcode(opcode).name} record at offset {offset} is cut short "
                               f"({length} bytes announced, {size - offset - 9} in the file)")
                 return
-            buf, pos = window.get(offset, 9 + length)  # the whole record, in memory
+            if pos + 9 + length > len(buf):
+                buf, pos = window.get(offset, 9 + length)  # the whole record, in memory
             body, stop = pos + 9, pos + 9 + length
             if len(buf) < stop:
                 report.end = f"file shrank while being read, at offset {offset}"
@@ -286,8 +304,7 @@ class RecordingReader:
         elif opcode == Opcode.CHANNEL:
             self._add_channel(Channel.read(_stream(body)))
         elif opcode == Opcode.METADATA:
-            record = Metadata.read(_stream(body))
-            self.metadata.append((record.name, record.metadata))
+            self.metadata.append(_metadata_record(body))
         elif opcode == Opcode.HEADER:
             self.library = Header.read(_stream(body)).library
         elif opcode == Opcode.FOOTER:
@@ -295,13 +312,19 @@ class RecordingReader:
 
     def _messages(self, data: bytes, offset: int, out: list[RecordedMessage]) -> None:
         """The messages in a run of records, appended to `out` (schema and channel records
-        taken in on the way).
+        taken in on the way), the chained ones folded into `self.chain` on the way.
 
-        The hot loop of every replay: one unpack gives a message's record header and its own.
+        The hot loop of every replay: one unpack gives a message's record header and its own;
+        a message is sliced only when delivered or folded, and built (as a plain tuple: a
+        NamedTuple's own constructor is a Python call) only when delivered.
         """
         wanted, report, append = self._wanted, self.report, out.append
         unpack, message, message_op, head = (_MESSAGE_RECORD.unpack_from, RecordedMessage,
                                              _MESSAGE_OP, _MESSAGE_HEAD)
+        new = tuple.__new__
+        folded, sealing = self._folded, self._sealing
+        if self.chain is not None:
+            parts, seal, pack_head = self.chain.digest.parts, self.chain.seal, pack_header
         counts: dict[int, int] = {}
         first, last = _NO_TIME, -1
         pos, end = 0, len(data)
@@ -327,8 +350,16 @@ class RecordingReader:
                     if log_time > last:
                         last = log_time
                     topic = wanted.get(channel_id)
+                    chained = folded.get(channel_id)
+                    if topic is None and chained is None and channel_id not in sealing:
+                        continue
+                    body = data[start + head:pos]
+                    if chained is not None:
+                        parts += (chained, pack_head(log_time, length - head), body)
+                    elif channel_id in sealing:
+                        seal(body)
                     if topic is not None:
-                        append(message(topic, log_time, sequence, data[start + head:pos]))
+                        append(new(message, (topic, log_time, sequence, body)))
                 elif opcode == Opcode.SCHEMA:
                     self._add_schema(Schema.read(_stream(data[start:pos])))
                 elif opcode == Opcode.CHANNEL:
@@ -359,6 +390,12 @@ class RecordingReader:
         )
         wanted = self.topics is None or channel.topic in self.topics
         self._wanted[channel.id] = channel.topic if wanted else None
+        self._folded.pop(channel.id, None)
+        self._sealing.discard(channel.id)
+        if self.chain is not None and channel.topic in CHAINED_TOPICS:
+            self._folded[channel.id] = channel.topic.encode()
+        elif self.chain is not None and channel.topic == schemas.CYCLE:
+            self._sealing.add(channel.id)
 
 
 _CHUNK_HEAD = struct.Struct("<QQQII")  # start and end time, uncompressed size and crc, ...
@@ -485,6 +522,44 @@ def _iter_records(data: bytes) -> Iterator[tuple[int, bytes]]:
             raise ValueError("record runs past the end")
         yield opcode, data[pos + 9 : pos + 9 + length]
         pos += 9 + length
+
+
+def _metadata_record(body: bytes) -> tuple[str, dict[str, str]]:
+    """A metadata record's name and map, read as mcap's `Metadata.read` reads them (a
+    string cut short by the record's end is kept short; EndOfFile where nothing is left)
+    without its stream object and calls per field: a recording holds one per chain head."""
+    name, pos = _string(body, 0)
+    if pos >= len(body):
+        raise EndOfFile()
+    (length,) = _unpack_u32(body, pos)
+    pos += 4
+    end, size, unpack = pos + length, len(body), _unpack_u32
+    strings: list[str] = []
+    while pos < end or len(strings) % 2:  # keys and values; a key's value, past the end too
+        if pos >= size:
+            raise EndOfFile()
+        (length,) = unpack(body, pos)
+        pos += 4
+        text = body[pos:pos + length]
+        if length and not text:
+            raise EndOfFile()
+        strings.append(str(text, "utf-8"))
+        pos += len(text)
+    return name, dict(zip(strings[::2], strings[1::2], strict=True))
+
+
+_unpack_u32 = struct.Struct("<I").unpack_from
+
+
+def _string(body: bytes, pos: int) -> tuple[str, int]:
+    """The string at `pos` and the position after it, as mcap reads one."""
+    if pos >= len(body):
+        raise EndOfFile()
+    (length,) = _unpack_u32(body, pos)
+    text = body[pos + 4:pos + 4 + length]
+    if length and not text:
+        raise EndOfFile()
+    return str(text, "utf-8"), pos + 4 + len(text)
 
 
 def _stream(body: bytes) -> ReadDataStream:
