@@ -11,6 +11,7 @@ import re
 import signal
 import socket
 import threading
+import time
 from collections.abc import AsyncIterator, Awaitable, Callable
 from pathlib import Path
 from typing import Any
@@ -188,6 +189,35 @@ async def test_every_log_line_of_a_cycle_carries_its_id(cell: SimCell) -> None:
     texts = [str(m["message"]) for m in recorded(cell, schemas.LOG)]
     assert any(t.startswith("cycle_started ") and f'cycle_id="{cycle_id}"' in t for t in texts)
     assert any(t.startswith("plc_command ") and "WELD_DONE" in t for t in texts)
+
+
+async def test_the_weld_done_line_carries_its_cycle_id_however_late_the_poll_thread_runs(
+        cell: SimCell) -> None:
+    """The poll thread hands an edge to the loop before anything else: a line it wrote after
+    (the thread held up on a loaded machine) could come after the cycle ended, without its
+    id. Here a PLC command line from that thread waits for the end of the run in progress."""
+    out = io.StringIO()
+    configure_logging("info", json=True, stream=out)
+    journal = cell.runtime.journal
+
+    def late_poll_thread(logger: Any, method: str, event: Any) -> Any:
+        if threading.current_thread().name == "plc-poll" and event["event"] == "plc_command":
+            deadline = time.monotonic() + 2.0
+            while journal.run is not None and time.monotonic() < deadline:
+                time.sleep(0.005)
+        return event
+
+    structlog.configure(processors=[late_poll_thread, *structlog.get_config()["processors"]])
+    try:
+        await cell.operator.calibrate()
+        report = await cell.operator.cycle(1, 1, RECIPE)
+    finally:
+        structlog.reset_defaults()
+    assert report.ok, report.note
+    events = [json.loads(line) for line in out.getvalue().splitlines()]
+    [started] = [e for e in events if e["event"] == "cycle_started"]
+    welds = [e for e in events if e["event"] == "plc_command" and e["command"] == "WELD_DONE"]
+    assert [e.get("cycle_id") for e in welds] == [started["cycle_id"]]
 
 
 # --- every fault code ----------------------------------------------------------------------

@@ -418,10 +418,7 @@ class PlcClient:
                         self._emit(CommandEdge(cmd, valve_code, safety, t))
         if health.event is not None:
             self._after(health.event)
-        for cmd in Command if taken else ():  # logged outside the lock: a log may block
-            if taken & cmd:
-                self._ack |= int(cmd)
-                log.info("plc_command", command=cmd.name, valve_code=valve_code)
+        self._ack |= taken  # the edges are the consumer's to log, in the order it takes them
         self._prev_cmd = bits
         self._ack &= bits  # the PLC dropped its bit: drop the ack (phase four)
         self._pc_heartbeat = (self._pc_heartbeat + 1) & 0xFFFF

@@ -267,6 +267,10 @@ class CellRuntime:
             event = await self.plc.next_event()
             self.journal.plc_in(event)
             if isinstance(event, CommandEdge):
+                # logged here, not in the poll thread, which hands the edge on first and
+                # could log it after its cycle ended (WELD_DONE): so the line carries the
+                # id of the run the machine takes the command in
+                log.info("plc_command", command=event.command.name, valve_code=event.valve_code)
                 self._check_health()  # a START or a RESET is judged on the links as they are
             for inp in plc_inputs(event, self.plc.safety):
                 self._feed(inp)
