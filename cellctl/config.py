@@ -17,7 +17,7 @@ import json
 import math
 import re
 import tomllib
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Collection, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any, Literal, get_args, get_origin
@@ -583,11 +583,15 @@ class CellConfig(_Model):
     def recipe(self, code: int) -> Recipe | None:
         return self.recipes.get(code)
 
-    def marker_models(self) -> Iterator[tuple[str, MarkerModel]]:
-        """Every marker model with where it is configured, rod first."""
-        yield "calibration.rod", self.calibration.rod
+    def marker_models(self, recipes: Collection[int] | None = None
+                      ) -> Iterator[tuple[str, MarkerModel]]:
+        """Every marker model with where it is configured, rod first; `recipes`: only
+        those of the recipes of these codes (that the table holds), no rod."""
+        if recipes is None:
+            yield "calibration.rod", self.calibration.rod
         for r in self.recipes.values():
-            yield f"recipe {r.code} ({r.name})", r.markers
+            if recipes is None or r.code in recipes:
+                yield f"recipe {r.code} ({r.name})", r.markers
 
     @property
     def source(self) -> ConfigSource | None:
@@ -917,9 +921,14 @@ def reload_recipes(running: CellConfig) -> RecipeReload:
         problems = [f"{p} (checked against the running config)" for p in _format_errors(err)]
         raise ConfigError(new_src.recipes_path or new_src.path, problems) from None
     merged._source = ConfigSource(src.path, src.text, new_src.recipes_path, new_src.recipes_text)
-    known = set(layout_warnings(running))
+    # The warnings the new table adds can only be those of recipes it adds or changes (the
+    # rod and every other recipe are as they run). Checking those alone keeps the reload
+    # short: it runs in a thread beside the PLC poll while a cycle may be under way, and
+    # the whole table's layouts, twice, held the GIL for ~100 ms (reflected on every poll).
+    changed = [code for code, r in merged.recipes.items() if running.recipes.get(code) != r]
+    known = set(layout_warnings(running, changed))
     return RecipeReload(merged, restart_keys(running, new),
-                        [w for w in layout_warnings(merged) if w not in known])
+                        [w for w in layout_warnings(merged, changed) if w not in known])
 
 
 def restart_keys(running: CellConfig, new: CellConfig) -> list[str]:
@@ -977,11 +986,12 @@ def layout_errors(config: CellConfig) -> list[str]:
     return errors
 
 
-def layout_warnings(config: CellConfig) -> list[str]:
+def layout_warnings(config: CellConfig, recipes: Collection[int] | None = None) -> list[str]:
     """Marker layouts whose labels distances alone cannot tell apart (docs/solver.md),
-    each saying what the cell will do with such a body (`layout.symmetry_warning`)."""
+    each saying what the cell will do with such a body (`layout.symmetry_warning`).
+    `recipes`: only the recipes of these codes (no rod); None: the rod and every recipe."""
     warnings = []
-    for where, model in config.marker_models():
+    for where, model in config.marker_models(recipes):
         noun = "rod" if where == "calibration.rod" else "casting"
         tol = _labelling_tolerance(config, where, model)
         warning = symmetry_warning(where, noun, model, tol)

@@ -23,6 +23,7 @@ import numpy as np
 import pytest
 from structlog.testing import capture_logs
 
+from cellctl import config as config_module
 from cellctl.config import CellConfig, ConfigError, load_config, reload_recipes, restart_keys
 from cellctl.contract import Command, StatusBit
 from cellctl.demo import Operator, Sims
@@ -190,6 +191,28 @@ def test_a_reload_keeps_the_running_sections_and_the_start_up_text(tmp_path: Pat
     assert new.source is not None and running.source is not None
     assert new.source.text == running.source.text  # config_text: the file the cell started on
     assert reload.restart_keys == ["plc.poll_period"] and reload.warnings == []
+
+
+def test_a_reload_checks_the_layouts_of_the_recipes_it_changes_only(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A reload runs in a thread beside the PLC poll, maybe during a cycle, holding the GIL
+    while it computes: the layouts it leaves as they are were checked at start-up and are
+    not walked again. A warning that an added recipe brings is reported all the same."""
+    path = tmp_path / "cell.toml"
+    path.write_text(cell_text(None, tmp_path), encoding="utf-8")
+    running = load_config(path, log_warnings=False)
+    edit(path, "height = 150.0", "height = 170.0")  # recipe 103 changed, its layout not
+    append(path, NEW_RECIPE.replace("A = [-120.0, 0.0, 0.0]", "A = [-140.0, 0.0, 0.0]")
+           .replace("C = [30.0, 150.0, 0.0]", "C = [0.0, 150.0, 0.0]"))  # isosceles: a warning
+    checked: list[str] = []
+    real = config_module.symmetry_warning
+    monkeypatch.setattr(config_module, "symmetry_warning",
+                        lambda where, *rest: checked.append(where) or real(where, *rest))
+    reload = reload_recipes(running)
+    names = {code: f"recipe {code} ({r.name})" for code, r in reload.config.recipes.items()}
+    assert sorted(checked) == sorted([names[103], names[103], names[NEW]])  # old and new 103
+    [warning] = reload.warnings
+    assert warning.startswith(f"{names[NEW]}: marker layout is ambiguous"), warning
 
 
 # --- in the running cell ------------------------------------------------------------------

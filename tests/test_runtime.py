@@ -4,6 +4,7 @@ the contract provoked and checked on the wire, the PLC and the record, and RESET
 from __future__ import annotations
 
 import asyncio
+import gc
 import io
 import json
 import os
@@ -218,6 +219,20 @@ async def test_the_weld_done_line_carries_its_cycle_id_however_late_the_poll_thr
     [started] = [e for e in events if e["event"] == "cycle_started"]
     welds = [e for e in events if e["event"] == "plc_command" and e["command"] == "WELD_DONE"]
     assert [e.get("cycle_id") for e in welds] == [started["cycle_id"]]
+
+
+async def test_what_start_up_made_is_out_of_the_collectors_way_while_the_cell_runs(
+        cell: SimCell) -> None:
+    """A full collection walks every object it tracks with the GIL held, and every thread
+    waits, the PLC poll too: over the whole heap that took most of a second on a loaded
+    machine (PLC_LOST mid-cycle). While the cell runs the start-up heap is frozen."""
+    rt = cell.runtime
+    assert gc.get_freeze_count() > 0
+    assert not any(o is rt or o is rt.journal for o in gc.get_objects())  # not walked
+    await cell.operator.calibrate()
+    assert (await cell.operator.cycle(1, 1, RECIPE)).ok
+    await rt.close()
+    assert gc.get_freeze_count() == 0  # what the cell held may be collected again
 
 
 # --- every fault code ----------------------------------------------------------------------

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 from collections import deque
 from collections.abc import Callable, Coroutine
 from dataclasses import dataclass
@@ -216,7 +217,14 @@ class CellRuntime:
 
     async def start(self) -> None:
         """Listen for the live view and the metrics (ListenError naming the key), open the
-        recording, bring the drivers up, ask the robot WHERE."""
+        recording, bring the drivers up, ask the robot WHERE.
+
+        First what the process holds (modules, schemas, this runtime) is collected once and
+        frozen out of the garbage collector's way until `close`: a full collection walks
+        every object with the GIL held, which stops every thread, the PLC poll and its
+        watchdog too (tens of ms on a quiet PC, most of a second on a loaded one: PLC_LOST)."""
+        gc.collect()
+        gc.freeze()
         self.monitoring.start(self.machine.state, plc=self.plc, robot=self.robot,
                               mocap=self.mocap, recorder=self.recorder)
         self.journal.open()
@@ -258,6 +266,7 @@ class CellRuntime:
         await self.plc.close()
         await asyncio.to_thread(self.journal.close)
         await asyncio.to_thread(self.monitoring.close)  # the view shows the end of the run
+        gc.unfreeze()  # what the cell held may go now (a process may start another runtime)
         log.info("cell_stopped")
 
     # --- inputs -------------------------------------------------------------------------
