@@ -922,9 +922,9 @@ def reload_recipes(running: CellConfig) -> RecipeReload:
         raise ConfigError(new_src.recipes_path or new_src.path, problems) from None
     merged._source = ConfigSource(src.path, src.text, new_src.recipes_path, new_src.recipes_text)
     # The warnings the new table adds can only be those of recipes it adds or changes (the
-    # rod and every other recipe are as they run). Checking those alone keeps the reload
-    # short: it runs in a thread beside the PLC poll while a cycle may be under way, and
-    # the whole table's layouts, twice, held the GIL for ~100 ms (reflected on every poll).
+    # rod and every other recipe are as they run). Checking those alone halves the reload's
+    # CPU time (the whole table's layouts, twice, were half of it): it runs in a thread
+    # beside the PLC poll, maybe during a cycle, and holds the GIL while it computes.
     changed = [code for code, r in merged.recipes.items() if running.recipes.get(code) != r]
     known = set(layout_warnings(running, changed))
     return RecipeReload(merged, restart_keys(running, new),
