@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 from collections import deque
 from collections.abc import Callable, Coroutine
 from dataclasses import dataclass
@@ -217,7 +218,14 @@ class CellRuntime:
 
     async def start(self) -> None:
         """Listen for the live view and the metrics (ListenError naming the key), open the
-        recording, bring the drivers up, ask the robot WHERE."""
+        recording, bring the drivers up, ask the robot WHERE.
+
+        First what the process holds (modules, schemas, this runtime) is collected once and
+        frozen out of the garbage collector's way until `close`: a full collection walks
+        every object with the GIL held, which stops every thread, the PLC poll and its
+        watchdog too (tens of ms on a quiet PC, most of a second on a loaded one: PLC_LOST)."""
+        gc.collect()
+        gc.freeze()
         self.monitoring.start(self.machine.state, plc=self.plc, robot=self.robot,
                               mocap=self.mocap, recorder=self.recorder)
         self.journal.open()
@@ -259,6 +267,7 @@ class CellRuntime:
         await self.plc.close()
         await asyncio.to_thread(self.journal.close)
         await asyncio.to_thread(self.monitoring.close)  # the view shows the end of the run
+        gc.unfreeze()  # what the cell held may go now (a process may start another runtime)
         log.info("cell_stopped")
 
     # --- inputs -------------------------------------------------------------------------
@@ -268,6 +277,10 @@ class CellRuntime:
             event = await self.plc.next_event()
             self.journal.plc_in(event)
             if isinstance(event, CommandEdge):
+                # logged here, not in the poll thread, which hands the edge on first and
+                # could log it after its cycle ended (WELD_DONE): so the line carries the
+                # id of the run the machine takes the command in
+                log.info("plc_command", command=event.command.name, valve_code=event.valve_code)
                 self._check_health()  # a START or a RESET is judged on the links as they are
             for inp in plc_inputs(event, self.plc.safety):
                 self._feed(inp)
