@@ -416,7 +416,7 @@ class RecordingConfig(_Model):
     #: the chain head is signed once this many links wait for a signature, or once the
     #: oldest has waited `sign_seconds` (and at every file close): docs/config.md
     sign_links: Annotated[int, Field(ge=1, le=10_000)] = 16
-    sign_seconds: Annotated[float, Field(gt=0, le=86_400)] = 300.0
+    sign_seconds: Annotated[float, Field(gt=0, le=86_400)] = 900.0
 
     @property
     def reserve_bytes(self) -> int:

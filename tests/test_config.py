@@ -168,10 +168,10 @@ def test_recording_keys_and_their_check(tmp_path: Path) -> None:
         _problems(_write(tmp_path, text)))
     text = _example_text().replace("keep_files = 500", "keep_files = 0", 1)
     assert "recording.keep_files" in _problems(_write(tmp_path, text))
-    assert (rec.sign_links, rec.sign_seconds) == (16, 300.0)  # the signing cadence
+    assert (rec.sign_links, rec.sign_seconds) == (16, 900.0)  # the signing cadence
     text = _example_text().replace("sign_links = 16", "sign_links = 0", 1)
     assert "recording.sign_links" in _problems(_write(tmp_path, text))
-    text = _example_text().replace("sign_seconds = 300.0", "sign_seconds = 0", 1)
+    text = _example_text().replace("sign_seconds = 900.0", "sign_seconds = 0", 1)
     assert "recording.sign_seconds" in _problems(_write(tmp_path, text))
 
 

@@ -71,7 +71,7 @@ _HEAD_EVERY_BYTES = 1024 * 1024
 #: reasoning is in docs/config.md): a head is signed once this many links wait for a
 #: signature, or once the oldest of them has waited this long
 SIGN_LINKS = 16
-SIGN_SECONDS = 300.0
+SIGN_SECONDS = 900.0
 _FIRST_TAIL = 64 * 1024
 _METADATA_OPCODE = 0x0C
 #: what reading past the last head stops at: the cut (or the damage) a crash left
