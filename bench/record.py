@@ -24,6 +24,7 @@
 from __future__ import annotations
 
 import argparse
+import gc
 import hashlib
 import io
 import os
@@ -41,9 +42,13 @@ import numpy as np
 from mcap.reader import make_reader
 from mcap.writer import Writer
 
+from cellctl.audit import cycles
 from cellctl.audit.replay import expand_paths, replay, to_json
+from cellctl.audit.trail import FileTrail
 from cellctl.record import Recorder, RunMetadata, schemas
 from cellctl.record.chain import split_chain
+from cellctl.record.metadata import FORMAT_VERSION
+from cellctl.record.payloads import codecs_for, loads
 from cellctl.record.reader import RecordingReader
 from cellctl.record.trail import HEAD_RECORD, SIGN_LINKS, SIGN_SECONDS, Trail, load_or_create_key
 
@@ -324,6 +329,38 @@ def replay_rate(paths: list[Path]) -> None:
           f"replay / bare read = {dt / bare:.2f}")
 
 
+def replay_phases(paths: list[Path], rounds: int = 5) -> None:
+    """Where a replay's CPU goes, min of `rounds` each, interleaved: the read of the audit's
+    topics without and with the chain's refold, the bare JSON load and the typed decode
+    (the codecs' checks) of the messages read, and the whole replay. The collector is off
+    while a phase runs (its cost depends on what else is alive, not on the phase)."""
+    messages = [(m.topic, m.data) for p in paths for m in RecordingReader(p, topics=cycles.TOPICS)]
+    codecs = codecs_for(FORMAT_VERSION)
+
+    def read(chained: bool) -> None:
+        for p in paths:
+            for _ in RecordingReader(p, topics=cycles.TOPICS, chain=FileTrail(p) if chained
+                                     else None):
+                pass
+
+    phases: dict[str, Callable[[], object]] = {
+        "read, no chain": lambda: read(False), "read, chain refolded": lambda: read(True),
+        "JSON loads alone": lambda: [loads(d) for _t, d in messages],
+        "typed decode": lambda: [codecs[t].decode(d) for t, d in messages],
+        "whole replay": lambda: replay(paths)}
+    cpu: dict[str, list[float]] = {name: [] for name in phases}
+    for _ in range(rounds):
+        for name, run in phases.items():
+            gc.collect()
+            gc.disable()
+            c0 = time.process_time()
+            run()
+            cpu[name].append(time.process_time() - c0)
+            gc.enable()
+    print(f"replay phases over {len(messages)} messages of the audit's topics, CPU s, min of "
+          f"{rounds}: " + "; ".join(f"{name} {min(v):.3f}" for name, v in cpu.items()))
+
+
 def report_time(paths: list[Path]) -> None:
     import matplotlib
 
@@ -344,7 +381,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--cycles", type=int, default=10_000)
     parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
-    parser.add_argument("--only", choices=("replay", "parallel", "report", "chain", "full"),
+    parser.add_argument("--only", choices=("replay", "phases", "parallel", "report", "chain",
+                                                "full"),
                         help="only this part (the others take minutes)")
     args = parser.parse_args()
     if args.only:
@@ -357,6 +395,8 @@ def main() -> None:
                 full_replay(Path(tmp), min(1000, args.cycles))
             elif args.only == "replay":
                 replay_rate(expand_paths([make_cycles(Path(tmp), args.cycles).parent]))
+            elif args.only == "phases":
+                replay_phases(expand_paths([make_cycles(Path(tmp), args.cycles).parent]))
             else:
                 report_time(expand_paths([make_cycles(Path(tmp), args.cycles).parent]))
         return
