@@ -157,15 +157,22 @@ def test_a_crash_continues_the_chain_from_the_last_cycle_after_the_last_head(
         result.chain.notes)
 
 
-def test_a_crashed_file_pruned_by_retention_still_audits_ok(tmp_path: Path) -> None:
-    """Retention records the pruned file's last link: for a file a crash ended, the one
-    after its last head (read from the data), which is what the next file continued from."""
+def _crashed_after_one_cycle(tmp_path: Path) -> tuple[Path, Path, Path]:
+    """(the state dir, the log dir, the file in it) after a calibration and one cycle, the
+    file as kill -9 left it (its last link after its last signed head)."""
     state, logs = tmp_path / "state", tmp_path / "logs"
     with Recorder(tmp_path / "running", metadata(), signing_key=state / KEY_FILE) as recorder:
         cell = SyntheticCell(recorder, example_config())
         cell.calibrate(frames=20)
         cell.cycle(101)
         killed = crashed_copy(recorder, logs)
+    return state, logs, killed
+
+
+def test_a_crashed_file_pruned_by_retention_still_audits_ok(tmp_path: Path) -> None:
+    """Retention records the pruned file's last link: for a file a crash ended, the one
+    after its last head (read from the data), which is what the next file continued from."""
+    state, logs, killed = _crashed_after_one_cycle(tmp_path)
     time.sleep(0.01)
     # a tiny split size: every cycle a new file, and keep 2: the crashed file goes
     with Recorder(logs, metadata(), signing_key=state / KEY_FILE, split_bytes=1,
@@ -182,12 +189,7 @@ def test_a_crashed_file_pruned_by_retention_still_audits_ok(tmp_path: Path) -> N
 
 def test_replay_with_the_public_key_names_the_links_after_the_last_signature(
         tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    state, logs = tmp_path / "state", tmp_path / "logs"
-    with Recorder(tmp_path / "running", metadata(), signing_key=state / KEY_FILE) as recorder:
-        cell = SyntheticCell(recorder, example_config())
-        cell.calibrate(frames=20)
-        cell.cycle(101)
-        killed = crashed_copy(recorder, logs)
+    state, logs, killed = _crashed_after_one_cycle(tmp_path)
     public = state / PUBLIC_KEY_FILE
     assert main(["replay", str(logs), "--public-key", str(public)]) == 0
     out = capsys.readouterr().out
