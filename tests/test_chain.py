@@ -4,18 +4,13 @@ CRC is right and only the chain can tell), cut by retention, renamed, killed mid
 
 from __future__ import annotations
 
-import os
-import signal
-import subprocess
-import sys
-import textwrap
-import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 import pytest
+from crash_helpers import kill_9_during_weld
 from cryptography.hazmat.primitives import serialization
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 from mcap.reader import make_reader
@@ -320,44 +315,11 @@ def test_a_forged_signature_or_another_key_is_refused(logs: tuple[Path, Path],
     assert any("do not verify" in p for p in forged.chain.problems)
 
 
-CHILD = textwrap.dedent("""
-    import sys, time
-    from pathlib import Path
-    sys.path.insert(0, sys.argv[2])
-    from cellctl.record import Recorder, RunMetadata
-    from synthetic import SyntheticCell, example_config
-    config = example_config()
-    recorder = Recorder(Path(sys.argv[1]), RunMetadata.for_run(config.config_text,
-                        config.recipes_json()), signing_key=Path(sys.argv[3]))
-    recorder.start()
-    cell = SyntheticCell(recorder, config)
-    cell.calibrate()
-    def weld():
-        print("weld", cell.cycles, flush=True)
-        time.sleep(0.2)
-    while True:
-        cell.cycle(101, during_weld=weld)
-""")
-
 
 def test_after_kill_9_the_next_start_continues_the_chain_and_says_so(tmp_path: Path) -> None:
-    script, log_dir, key = tmp_path / "child.py", tmp_path / "logs", tmp_path / KEY_FILE
-    script.write_text(CHILD)
-    proc = subprocess.Popen([sys.executable, str(script), str(log_dir),
-                             str(Path(__file__).resolve().parent), str(key)],
-                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
-    watchdog = threading.Timer(60.0, proc.kill)
-    watchdog.start()
-    try:
-        assert proc.stdout is not None
-        for line in proc.stdout:
-            if line.split() == ["weld", "3"]:  # two cycles done, the third in progress
-                os.kill(proc.pid, signal.SIGKILL)
-                break
-        proc.wait(timeout=30)
-    finally:
-        watchdog.cancel()
-        proc.kill()
+    log_dir, key = tmp_path / "logs", tmp_path / KEY_FILE
+    # two cycles done, the third in progress
+    kill_9_during_weld(tmp_path, log_dir, 3, 101, signing_key=key)
     (killed,) = recording_files(log_dir)
     started = time.monotonic()
     tail = last_head(killed)

@@ -3,12 +3,8 @@
 from __future__ import annotations
 
 import json
-import os
 import random
 import signal
-import subprocess
-import sys
-import textwrap
 import threading
 import time
 from datetime import UTC, datetime
@@ -17,6 +13,7 @@ from pathlib import Path
 import jsonschema
 import numpy as np
 import pytest
+from crash_helpers import kill_9_during_weld
 from mcap.data_stream import ReadDataStream
 from mcap.reader import make_reader
 from mcap.records import Chunk, Message
@@ -403,47 +400,12 @@ def test_nan_markers_are_recorded_as_null_and_read_back_as_nan(tmp_path: Path,
     assert np.isnan(frame_array(msg.json()["markers"])[0, 1])
 
 
-CHILD = textwrap.dedent("""
-    import sys, time
-    from pathlib import Path
-    sys.path.insert(0, sys.argv[2])  # tests/, for the synthetic cell
-    from cellctl.record import Recorder, RunMetadata
-    from synthetic import SyntheticCell, example_config
-    config = example_config()
-    recorder = Recorder(Path(sys.argv[1]), RunMetadata.for_run(config.config_text,
-                                                               config.recipes_json()))
-    recorder.start()
-    cell = SyntheticCell(recorder, config)
-    cell.calibrate()
-    def weld():
-        print("weld", cell.cycles, flush=True)
-        time.sleep(0.2)
-    while True:
-        cell.cycle(104, during_weld=weld)
-        print("done", cell.cycles, flush=True)
-""")
-
 
 def test_kill_9_mid_cycle_loses_only_that_cycle(tmp_path: Path) -> None:
-    script = tmp_path / "child.py"
-    script.write_text(CHILD)
     log_dir = tmp_path / "logs"
-    proc = subprocess.Popen([sys.executable, str(script), str(log_dir),
-                             str(Path(__file__).resolve().parent)], stdout=subprocess.PIPE,
-                            stderr=subprocess.DEVNULL, text=True)
-    watchdog = threading.Timer(60.0, proc.kill)  # never hang the suite
-    watchdog.start()
-    try:
-        assert proc.stdout is not None
-        for line in proc.stdout:
-            if line.split() == ["weld", "4"]:  # cycles 1-3 done, 4 in progress
-                os.kill(proc.pid, signal.SIGKILL)
-                break
-        proc.wait(timeout=30)
-    finally:
-        watchdog.cancel()
-        proc.kill()
-    assert proc.returncode == -signal.SIGKILL
+    # cycles 1-3 done, 4 in progress
+    returncode = kill_9_during_weld(tmp_path, log_dir, 4, 104)
+    assert returncode == -signal.SIGKILL
     (path,) = recording_files(log_dir)
     result = replay([path])
     assert not result.files[0].closed and not result.files[0].damaged
