@@ -324,16 +324,21 @@ def test_sim_cli_refuses_a_recipe_without_a_config(capsys: pytest.CaptureFixture
 # --- reading lazily while nobody asks for frames ---------------------------------------
 
 
-async def test_idle_source_counts_frames_without_decoding_them(
-        monkeypatch: pytest.MonkeyPatch) -> None:
-    decoded: list[bytes] = []
+@pytest.fixture
+def decoded(monkeypatch: pytest.MonkeyPatch) -> list[bytes]:
+    """Every line the source decodes into a frame, in order."""
+    lines: list[bytes] = []
     real = mocap_module.parse_jsonl_frame
 
     def counting(line: bytes) -> tuple[int, float, np.ndarray]:
-        decoded.append(line)
+        lines.append(line)
         return real(line)
 
     monkeypatch.setattr(mocap_module, "parse_jsonl_frame", counting)
+    return lines
+
+
+async def test_idle_source_counts_frames_without_decoding_them(decoded: list[bytes]) -> None:
     async with streaming() as (sim, source):
         await until(lambda: source.stats.received > 0)
         await asyncio.sleep(0.05)
@@ -351,15 +356,7 @@ async def test_idle_source_counts_frames_without_decoding_them(
 
 
 async def test_latest_shows_the_newest_frame_and_keeps_the_source_lazy(
-        monkeypatch: pytest.MonkeyPatch) -> None:
-    decoded: list[bytes] = []
-    real = mocap_module.parse_jsonl_frame
-
-    def counting(line: bytes) -> tuple[int, float, np.ndarray]:
-        decoded.append(line)
-        return real(line)
-
-    monkeypatch.setattr(mocap_module, "parse_jsonl_frame", counting)
+        decoded: list[bytes]) -> None:
     async with streaming() as (sim, source):
         await until(lambda: source.latest is not None)
         await asyncio.sleep(0.05)
