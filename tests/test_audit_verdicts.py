@@ -1,11 +1,13 @@
 """Issue 13, items 1 and 6: verdicts that say what is known, and the recording format versions.
 
 Every file here is made by the recorder (SyntheticCell) and then damaged, cut or recovered,
-or written by the plain mcap writer without cellctl's metadata; tests/data holds a small
-file of each format version (format-v1.mcap was written by the code at commit 82f9c85;
-format-v2.mcap and format-v3.mcap by the recorder of their version, with SyntheticCell's
+or written by the plain mcap writer without cellctl's metadata. tests/data holds a small
+file of each older format version, which today's recorder can no longer write
+(format-v1.mcap was written by the code at commit 82f9c85, format-v2.mcap by the recorder
+of version 2); today's version is recorded here (`version_file`) the same way: SyntheticCell's
 calibrate(frames=30) then cycles 101 ok, 102 ok, 103 markers, 104 limits, 105 estop of
-frames=5: the same seed, so the same cycles in each).
+frames=5, the same seed, so the same cycles in each. A format version bump keeps a file
+of the version it leaves (`test_every_older_format_version_has_its_file`).
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import struct
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -49,6 +52,30 @@ def _record(path: Path, config: CellConfig, chunk_bytes: int = 1 << 20) -> Path:
             cell.cycle(code, outcome, frames=5)  # type: ignore[arg-type]
     assert recorder.path is not None
     return recorder.path
+
+
+#: the cycles of every format version's file: (valve code, outcome)
+_VERSION_CYCLES = ((101, "ok"), (102, "ok"), (103, "markers"), (104, "limits"), (105, "estop"))
+
+
+@pytest.fixture(scope="module")
+def version_file(tmp_path_factory: pytest.TempPathFactory,
+                 config: CellConfig) -> Callable[[int], Path]:
+    """The file of a format version: tests/data's for an older one, today's recorded."""
+    metadata = RunMetadata.for_run(config.config_text, config.recipes_json())
+    with Recorder(tmp_path_factory.mktemp("today"), metadata) as recorder:
+        cell = SyntheticCell(recorder, config)
+        cell.calibrate(frames=30)
+        for code, outcome in _VERSION_CYCLES:
+            cell.cycle(code, outcome, frames=5)  # type: ignore[arg-type]
+    today = recorder.path
+    assert today is not None
+    return lambda version: today if version == FORMAT_VERSION else DATA / f"format-v{version}.mcap"
+
+
+def test_every_older_format_version_has_its_file() -> None:
+    assert sorted(p.name for p in DATA.glob("format-v*.mcap")) == [
+        f"format-v{v}.mcap" for v in sorted(FORMAT_VERSIONS) if v < FORMAT_VERSION]
 
 
 @pytest.fixture(scope="module")
@@ -344,8 +371,9 @@ def test_the_recorder_writes_today_s_format_version(small_chunks: Path) -> None:
 
 
 @pytest.mark.parametrize("version", sorted(FORMAT_VERSIONS))
-def test_every_format_version_written_so_far_replays(version: int) -> None:
-    path = DATA / f"format-v{version}.mcap"
+def test_every_format_version_written_so_far_replays(
+        version: int, version_file: Callable[[int], Path]) -> None:
+    path = version_file(version)
     assert path.stat().st_size < 100_000
     run = file_info(path).run()
     assert run is not None and run.format_version == version
@@ -362,12 +390,12 @@ def test_every_format_version_written_so_far_replays(version: int) -> None:
     assert all(r.rms_mm is not None and r.residual_max_mm is not None for r in moved)
 
 
-def _solutions(version: int) -> list[dict[str, Any]]:
-    """The solutions of tests/data's file of `version`, decoded as the audit decodes them."""
+def _solutions(path: Path, version: int) -> list[dict[str, Any]]:
+    """The solutions of the file of `version`, decoded as the audit decodes them."""
     from cellctl.record.reader import RecordingReader
 
     codec = payloads.codecs_for(version)[schemas.SOLUTION]
-    reader = RecordingReader(DATA / f"format-v{version}.mcap", topics={schemas.SOLUTION})
+    reader = RecordingReader(path, topics={schemas.SOLUTION})
     return [codec.decode(m.data)["solution"] for m in reader]
 
 
@@ -376,13 +404,15 @@ def _shape(value: Any) -> Any:
     return {k: _shape(v) for k, v in value.items()} if isinstance(value, dict) else None
 
 
-def test_every_version_s_solutions_are_read_in_one_shape_the_casting_held_once() -> None:
-    newest = _solutions(FORMAT_VERSION)
+def test_every_version_s_solutions_are_read_in_one_shape_the_casting_held_once(
+        version_file: Callable[[int], Path]) -> None:
+    newest = _solutions(version_file(FORMAT_VERSION), FORMAT_VERSION)
     assert newest and all(set(s) == {"casting", "motion", "oat", "rpy"} for s in newest)
     assert all({"pose", "rms_mm", "used_frames"} <= set(s["casting"]) for s in newest)
-    # the same cycles in each file: version 2 upgraded is exactly what version 3 wrote
-    assert _solutions(2) == newest
-    old = _solutions(1)  # an older solver: the same shape, the same fit to the last bits
+    # the same cycles in each file: version 2 upgraded is exactly what today's recorder writes
+    assert _solutions(version_file(2), 2) == newest
+    # an older solver: the same shape, the same fit to the last bits
+    old = _solutions(version_file(1), 1)
     assert [_shape(s) for s in old] == [_shape(s) for s in newest]
     for before, now in zip(old, newest, strict=True):
         assert before["casting"]["used_frames"] == now["casting"]["used_frames"]
