@@ -273,7 +273,8 @@ async def test_rtu_link_reads_and_writes_the_pymodbus_server(pty_pair: tuple[str
 def rtu_responder(path: str,
                   answers: Callable[[bytes], bytes]) -> Iterator[list[tuple[str, float]]]:
     """The PLC end of a pty pair, raw: reads each request whole, answers `answers(request)`;
-    notes when each request began to arrive and when each answer was written."""
+    notes when each request began to arrive (when read: never before it came) and when each
+    answer was about to be written (never after the client could read it)."""
     fd = os.open(path, os.O_RDWR | os.O_NOCTTY)
     log: list[tuple[str, float]] = []
     stop = threading.Event()
@@ -290,8 +291,11 @@ def rtu_responder(path: str,
             buffer += chunk
             size = 8 if buffer[1:2] == b"\x03" else 9 + buffer[6] if len(buffer) > 6 else 99
             if len(buffer) >= size:
-                os.write(fd, answers(buffer[:size]))
+                answer = answers(buffer[:size])
+                # noted before the write: the client cannot have the answer earlier, so a
+                # thread held up after the write (a loaded machine) cannot shrink a gap
                 log.append(("answer", time.monotonic()))
+                os.write(fd, answer)
                 buffer = b""
 
     thread = threading.Thread(target=serve, daemon=True)
