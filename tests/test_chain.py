@@ -242,6 +242,22 @@ def split_dir(base: Path, keep_files: int) -> Path:
     return base / "logs"
 
 
+def test_a_file_cut_short_before_the_newest_is_caught(tmp_path: Path) -> None:
+    """Its last cycles, heads and footer cut off, a file reads as one a crash ended; but
+    the next file continues from a link the cut file no longer holds, and the cut file was
+    read: being on disk does not account for it."""
+    files = recording_files(split_dir(tmp_path, keep_files=100))
+    assert replay(files).ok
+    data = files[1].read_bytes()
+    files[1].write_bytes(data[: len(data) // 2])
+    result = replay(files)
+    assert not result.ok
+    assert any(f"{files[1].name} is missing" in p and files[2].name in p
+               for p in result.chain.problems), chain_text(result)
+    # the next file replayed alone: its predecessor, on disk but not read, accounts for it
+    assert replay(files[2:]).chain.ok
+
+
 def test_retention_is_not_tampering_but_a_file_removed_by_hand_is(tmp_path: Path) -> None:
     pruned = split_dir(tmp_path / "pruned", keep_files=3)
     result = replay(recording_files(pruned))

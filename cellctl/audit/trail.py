@@ -125,8 +125,9 @@ def judge(trails: Sequence[FileTrail], public_key: Ed25519PublicKey | None,
         if sum(1 for t in group if t.links) > 1:
             report.problems.append(f"chain: {', '.join(t.path.name for t in group)} all continue "
                                    f"from link {previous[:12]}: a fork (a file copied or edited)")
+    read = {t.path.name for t in trails}
     for t in _chain_order(chained, by_previous):
-        _judge_file(t, report, public_key, start_ok=_start_ok(t, chained, pruned_ends))
+        _judge_file(t, report, public_key, start_ok=_start_ok(t, chained, pruned_ends, read))
     report.links = sum(len(t.links) for t in chained)
     return report
 
@@ -144,11 +145,15 @@ def _without_copied(trails: Sequence[FileTrail], copies: Mapping[str, str],
             left.append(t)
             continue
         missing = {link.hash for link in t.links} - {link.hash for link in copy.links}
-        if copy.previous == t.previous and not missing:
+        intact = not check_links(t.links, t.previous or GENESIS)  # else judged as read
+        if copy.previous == t.previous and not missing and intact:
             report.copied[t.path.name] = copy.path.name
             report.files[t.path.name] = (
                 f"the same {len(t.links)} links as its recovered copy {copy.path.name}, read "
                 "in its place: the same cycles, counted once")
+            continue
+        if not intact and copy.previous == t.previous and not missing:
+            left.append(t)  # the original was edited after its copy was made: judged itself
             continue
         why = (f"{len(missing)} of its {len(t.links)} links are not in it" if missing
                else "it continues from another link")
@@ -178,15 +183,19 @@ def _chain_order(chained: Sequence[FileTrail],
     return order
 
 
-def _start_ok(t: FileTrail, chained: Sequence[FileTrail], pruned_ends: set[str]) -> str:
-    """Why the file's predecessor is accounted for ("" when it is not)."""
+def _start_ok(t: FileTrail, chained: Sequence[FileTrail], pruned_ends: set[str],
+              read: set[str]) -> str:
+    """Why the file's predecessor is accounted for ("" when it is not). A predecessor that
+    was read but does not end at the link this file continues from was cut: it is not
+    accounted for by being on disk."""
     if t.previous == GENESIS:
         return "the first file of the log directory"
     if any(o is not t and o.last == t.previous for o in chained):
         return "after the file before it"
     if t.previous in pruned_ends:
         return "after a file deleted by retention"
-    if t.previous_file and (t.path.parent / t.previous_file).exists():
+    if t.previous_file and t.previous_file not in read and (
+            t.path.parent / t.previous_file).exists():
         return f"after {t.previous_file}, which was not read"
     return ""
 
