@@ -325,6 +325,29 @@ def test_a_damaged_file_and_its_copy_count_the_lost_cycle_once_and_fail(
     assert not result.ok  # accepting the copy does not make the lost cycle verifiable
 
 
+def test_an_original_edited_after_its_copy_was_made_is_judged_itself(
+        small_chunks: Path, tmp_path: Path) -> None:
+    """The copy holds the link hashes as recorded; an edit of the original afterwards (a
+    frame's number changed, every CRC written again) leaves those hashes but not what they
+    recompute to: the original is not left to its copy, and its edit is found."""
+    from test_chain import rewrite  # the plain mcap writer, fresh CRCs
+
+    original, copy = _with_copy(small_chunks, tmp_path / "logs")
+    assert replay([original, copy], accept_recovered=True).ok
+
+    def edit(msgs: list[Any]) -> list[Any]:
+        at = next(i for i, m in enumerate(msgs) if m[0] == schemas.MOCAP
+                  and b'"cycle_id":"c000002"' in m[3])
+        topic, t, seq, data = msgs[at]
+        msgs[at] = (topic, t, seq, data.replace(b'"frame":', b'"frame":1', 1))
+        return msgs
+
+    rewrite(original, edit)
+    result = replay([original, copy], accept_recovered=True)
+    assert not result.ok and result.chain.copied == {}
+    assert "its messages were changed" in result.chain.cycles["c000002"]
+
+
 def test_a_copy_without_its_original_s_links_is_not_the_same_cycles(
         small_chunks: Path, tmp_path: Path) -> None:
     cut = tmp_path / "logs" / small_chunks.name

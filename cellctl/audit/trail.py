@@ -145,14 +145,16 @@ def _without_copied(trails: Sequence[FileTrail], copies: Mapping[str, str],
             left.append(t)
             continue
         missing = {link.hash for link in t.links} - {link.hash for link in copy.links}
-        intact = not check_links(t.links, t.previous or GENESIS)  # else judged as read
-        if copy.previous == t.previous and not missing and intact:
+        # each link read back as the copy's: an original edited after its copy was made
+        # recomputes otherwise, and is judged itself
+        as_copied = {_read_back(link) for link in t.links} <= {_read_back(c) for c in copy.links}
+        if copy.previous == t.previous and not missing and as_copied:
             report.copied[t.path.name] = copy.path.name
             report.files[t.path.name] = (
                 f"the same {len(t.links)} links as its recovered copy {copy.path.name}, read "
                 "in its place: the same cycles, counted once")
             continue
-        if not intact and copy.previous == t.previous and not missing:
+        if not as_copied and copy.previous == t.previous and not missing:
             left.append(t)  # the original was edited after its copy was made: judged itself
             continue
         why = (f"{len(missing)} of its {len(t.links)} links are not in it" if missing
@@ -162,6 +164,10 @@ def _without_copied(trails: Sequence[FileTrail], copies: Mapping[str, str],
                                "copy of another file of that name; replay them apart")
         left.append(t)
     return left
+
+
+def _read_back(link: Link) -> tuple[str, str, bool]:
+    return link.hash, link.recomputed, link.digest_ok
 
 
 def _chain_order(chained: Sequence[FileTrail],
