@@ -165,6 +165,27 @@ def test_run_with_the_live_port_in_use_exits_1_naming_the_key(tmp_path: Path) ->
     assert "Traceback" not in err
 
 
+async def test_a_start_that_fails_leaves_the_collector_as_it_found_it(
+        tmp_path: Path) -> None:
+    """The start freezes the heap out of the collector before the drivers come up; a start
+    that fails (the live port taken) unfreezes it, closed or not."""
+    import gc
+
+    from cellctl.live import ListenError
+    from cellctl.runtime import CellRuntime
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen(1)
+        cfg = load_config(example_config_path())
+        cfg = cfg.model_copy(update={"live": cfg.live.model_copy(
+            update={"enabled": True, "port": taken.getsockname()[1]})})
+        rt = CellRuntime(cfg, state_dir=tmp_path / "state", log_dir=tmp_path / "logs")
+        with pytest.raises(ListenError):
+            await rt.start()
+    assert gc.get_freeze_count() == 0
+
+
 async def test_between_windows_marker_frames_are_read_for_a_subscriber_only(
         cell: SimCell) -> None:
     live = live_of(cell)

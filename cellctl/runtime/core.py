@@ -226,27 +226,31 @@ class CellRuntime:
         watchdog too (tens of ms on a quiet PC, most of a second on a loaded one: PLC_LOST)."""
         gc.collect()
         gc.freeze()
-        self.monitoring.start(self.machine.state, plc=self.plc, robot=self.robot,
-                              mocap=self.mocap, recorder=self.recorder)
-        self.journal.open()
-        self._mirror()
-        await self.plc.start()
-        await self.mocap.start()
         try:
-            await self.robot.connect()
-        except CellFault as err:  # a fault: the start-up WHERE fails and says so
-            log.error("robot_not_connected", reason=err.reason)
-            self.supervisor.robot_lost()
-        self.supervisor.start({"cell-plc-events": self._pump_plc(),
-                               "cell-health": self._watch_health(),
-                               "cell-idle-markers": self.monitoring.idle_markers(
-                                   self.mocap, lambda: self.journal.window_open)})
-        log.info("cell_started", state=self.machine.state.name, plc=self.plc.where,
-                 robot=self.robot.endpoint, mocap=self.mocap.endpoint,
-                 recording=str(self.journal.path))
-        self._apply(self.machine.take_effects())
-        self._check_health()
-        self._mirror()
+            self.monitoring.start(self.machine.state, plc=self.plc, robot=self.robot,
+                                  mocap=self.mocap, recorder=self.recorder)
+            self.journal.open()
+            self._mirror()
+            await self.plc.start()
+            await self.mocap.start()
+            try:
+                await self.robot.connect()
+            except CellFault as err:  # a fault: the start-up WHERE fails and says so
+                log.error("robot_not_connected", reason=err.reason)
+                self.supervisor.robot_lost()
+            self.supervisor.start({"cell-plc-events": self._pump_plc(),
+                                   "cell-health": self._watch_health(),
+                                   "cell-idle-markers": self.monitoring.idle_markers(
+                                       self.mocap, lambda: self.journal.window_open)})
+            log.info("cell_started", state=self.machine.state.name, plc=self.plc.where,
+                     robot=self.robot.endpoint, mocap=self.mocap.endpoint,
+                     recording=str(self.journal.path))
+            self._apply(self.machine.take_effects())
+            self._check_health()
+            self._mirror()
+        except BaseException:  # a failed start leaves the collector as it found it
+            gc.unfreeze()
+            raise
 
     async def close(self) -> None:
         """Stop the robot if it moves, close the run and the recording, drop the links."""
@@ -265,9 +269,11 @@ class CellRuntime:
         await self.robot.close()
         await self.mocap.close()
         await self.plc.close()
-        await asyncio.to_thread(self.journal.close)
-        await asyncio.to_thread(self.monitoring.close)  # the view shows the end of the run
-        gc.unfreeze()  # what the cell held may go now (a process may start another runtime)
+        try:
+            await asyncio.to_thread(self.journal.close)
+        finally:  # a recording that fails to close leaves no endpoint listening, no heap frozen
+            await asyncio.to_thread(self.monitoring.close)  # the view shows the end of the run
+            gc.unfreeze()  # what the cell held may go now (a process may start another runtime)
         log.info("cell_stopped")
 
     # --- inputs -------------------------------------------------------------------------
