@@ -542,8 +542,12 @@ def _check_one_pose(
     placed = np.einsum("sij,mj->smi", rot[order], body.model) + trans[order][:, None, :]
     apart = np.linalg.norm(placed - placed[0], axis=-1).max(axis=-1)
     if (apart > body.tol).any():
-        other = order[int(np.argmax(apart > body.tol))]
-        if not set(frame.candidates[chosen]) & set(frame.candidates[other]):
+        far = [o for o, a in zip(order, apart, strict=True) if a > body.tol]
+        used = set(frame.candidates[chosen])
+        # any disjoint copy among those placed apart, not only the first of them: one that
+        # shares a point with the chosen labelling may come before a whole second casting
+        other = next((o for o in far if not used & set(frame.candidates[o])), far[0])
+        if not used & set(frame.candidates[other]):
             raise SecondBody(
                 f"ambiguous: two complete copies of the body in one frame "
                 f"({_describe(body.labels, frame.candidates[chosen])} and "
