@@ -28,7 +28,14 @@ from numpy.typing import ArrayLike
 
 from cellctl.config import CellConfig, Recipe, ToolConfig, VerifyConfig
 from cellctl.faults import CalibrationInvalid, MarkersInvalid, PositionNotReached
-from cellctl.labelling import Body, Region, fit_checked, label_body, second_instance
+from cellctl.labelling import (
+    Body,
+    Region,
+    SecondBody,
+    fit_checked,
+    label_body,
+    second_instance,
+)
 from cellctl.registration import FloatArray
 from cellctl.solver import (
     Calibration,
@@ -420,6 +427,8 @@ def verify_window(frames: Sequence[ArrayLike], recipe: Recipe, casting: CastingS
     body = Body.of(recipe.markers, cfg.solver, recipe.tolerance)
     try:
         avg = label_body(rest, body)
+    except SecondBody as err:  # whole second copies in the frames: never taken for hidden
+        raise MarkersInvalid(f"verification: {err.reason}") from err
     except MarkersInvalid:
         avg = None  # hidden (the plate): the Measuring window's pose stands
     T_C_V, shift, seen = casting.T_C_V, None, 0

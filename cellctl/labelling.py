@@ -890,7 +890,9 @@ def _average(window: _Window, body: Body, need: int) -> tuple[
     failures = [RejectedFrame(k, r) for k, r in sorted(window.failures.items())]
     good = np.flatnonzero(window.labelled)
     if len(good) < need:
-        raise MarkersInvalid(
+        # frames refused as two copies of the body: a second casting, not a hidden one
+        refusal = SecondBody if window.second_bodies else MarkersInvalid
+        raise refusal(
             f"only {len(good)} of {total} frames could be labelled (need {need}): "
             + _summary(failures)
         )

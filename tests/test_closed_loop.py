@@ -411,6 +411,20 @@ def test_a_casting_that_moved_before_the_verification_is_markers_invalid() -> No
                       CastingSeen.of(solution), cal.T_C_R0 @ solution.motion, cfg)
 
 
+def test_a_second_casting_in_every_verification_frame_is_refused_not_taken_for_hidden(
+        ) -> None:
+    """Every frame holds the casting and a whole second copy of it: each frame is refused as
+    two copies, and the window is a second casting (MARKERS_INVALID), not a casting the
+    plate hides (which would let the Measuring pose stand)."""
+    cfg = config()
+    scene, cal, _, solution = measured_cycle(cfg)
+    other = scene.T_C_V.apply(cfg.recipes[7].markers.points()) + np.array([400.0, 0.0, 0.0])
+    frames = [np.vstack([f, other]) for f in verification_frames(scene, solution)]
+    with pytest.raises(MarkersInvalid, match="verification: only 0 of 30 frames"):
+        verify_window(frames, cfg.recipes[7], CastingSeen.of(solution),
+                      cal.T_C_R0 @ solution.motion, cfg)
+
+
 def test_no_tool_where_it_is_predicted_is_markers_invalid() -> None:
     cfg = config()
     scene, cal, _, solution = measured_cycle(cfg)
