@@ -7,6 +7,7 @@ carries one of these codes, so the runtime can hand it to the PLC unchanged.
 from __future__ import annotations
 
 from enum import IntEnum
+from typing import Self
 
 
 class FaultCode(IntEnum):
@@ -45,6 +46,14 @@ class CellFault(Exception):
 
     def __str__(self) -> str:
         return f"{self.code.name}: {self.reason}"
+
+    def as_value(self) -> Self:
+        """This fault kept as an answer (a frame's or a window's refusal), without the
+        traceback of its raise and the exception it was raised handling: a traceback holds
+        every frame up the stack with its locals, so a kept fault made a reference cycle
+        that held a replay's whole batch of cycles alive until the collector found it."""
+        self.__context__ = self.__cause__ = None
+        return self.with_traceback(None)
 
 
 class MarkersInvalid(CellFault):

@@ -431,7 +431,7 @@ def _prepare(frame: ArrayLike, body: Body, dm: FloatArray) -> _Frame:
         if not candidates:
             raise MarkersInvalid(_no_match_reason(pts, labels, masks, body.collinear_ratio))
     except MarkersInvalid as err:
-        return _Frame(np.zeros((0, 3)), [], err)
+        return _Frame(np.zeros((0, 3)), [], err.as_value())
     return _Frame(pts, candidates)
 
 
@@ -586,7 +586,7 @@ def _label_full(frames: Sequence[ArrayLike], body: Body) -> list[Labelled | Mark
         try:
             out.append(_decide(w, body, fit, rows))
         except MarkersInvalid as err:
-            out.append(err)
+            out.append(err.as_value())
     return out
 
 
@@ -746,7 +746,7 @@ def label_bodies(windows: Sequence[Sequence[ArrayLike]],
         try:
             out.append(_label_window(frames, stacks[i], body, carried.get(i)))
         except MarkersInvalid as err:
-            out.append(err)
+            out.append(err.as_value())
     return out
 
 

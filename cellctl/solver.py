@@ -559,7 +559,7 @@ def solve_cycles(windows: Sequence[Sequence[ArrayLike]], recipe: Recipe,
                 raise avg
             out.append(_solved(avg, body, recipe, calibration, cfg))
         except CellFault as fault:
-            out.append(fault)
+            out.append(fault.as_value())
     return out
 
 

@@ -174,7 +174,7 @@ class Verifier:
                 try:
                     self._calibrations[cal_key] = Calibration.from_dict(cal_dict)
                 except CellFault as fault:
-                    self._calibrations[cal_key] = fault
+                    self._calibrations[cal_key] = fault.as_value()
             calibration = self._calibrations[cal_key]
         return _Job(cycle, config, recipe, recipe_key, calibration, cal_key)
 
@@ -285,7 +285,7 @@ def _solve(job: _Job) -> Outcome:
     try:
         return solve_cycle(job.frames, job.recipe, job.calibration, job.config).motion
     except CellFault as fault:
-        return fault
+        return fault.as_value()
 
 
 def _judge_calibration(job: _Job) -> Check:

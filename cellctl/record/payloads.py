@@ -311,9 +311,7 @@ Spec = tuple[tuple[str, Rule], ...]
 
 def _check(d: Mapping[str, Any], spec: Spec, where: str = "") -> None:
     """Every field of `spec` in `d` as its rule says; ValueError naming the first that is not
-    (`where`: the path of `d` in the message, "solution." for a nested object).
-
-    One call per message, on every message a replay reads: kept to a loop of lookups."""
+    (`where`: the path of `d` in the message, "solution." for a nested object)."""
     get = d.get
     for key, rule in spec:
         value = get(key, _MISSING)
@@ -338,25 +336,56 @@ def _names(kinds: tuple[type, ...]) -> list[str]:
     return [json_names.get(k.__name__, k.__name__) for k in kinds if k is not _Absent]
 
 
+def _terms(spec: Spec, env: dict[str, Any]) -> str:
+    """`spec` as one Python expression over `get` (the message's dict.get), its rules put
+    in `env` under the names it uses."""
+    env["_MISSING"] = _MISSING
+    terms = []
+    for i, (key, rule) in enumerate(spec):
+        env[f"r{i}"] = rule
+        if isinstance(rule, frozenset):
+            terms.append(f"(type(v := get({key!r}, _MISSING)) is str and v in r{i})")
+        elif len(rule) == 1:
+            env[f"r{i}"] = rule[0]
+            terms.append(f"type(get({key!r}, _MISSING)) is r{i}")
+        else:
+            terms.append(f"type(get({key!r}, _MISSING)) in r{i}")
+    return " and ".join(terms)
+
+
+def _predicate(spec: Spec) -> Callable[[Mapping[str, Any]], bool]:
+    """True when every field of `d` is as `spec` says (`_check` without the wording)."""
+    env: dict[str, Any] = {}
+    exec(f"def ok(d):\n    get = d.get\n    return {_terms(spec, env)}\n", env)
+    return env["ok"]
+
+
+def _compiled(spec: Spec, where: str = "") -> Callable[[dict[str, Any]], Any]:
+    """`_check` of `spec` as one generated expression (as dataclasses writes __init__): it
+    runs on every message a replay reads, where a loop over the rules costs a lookup and
+    a test per rule more. Returns `d`; when a field fails, `_check` names it."""
+    env: dict[str, Any] = {"_check": _check, "spec": spec, "where": where}
+    exec(f"def check(d):\n    get = d.get\n    if {_terms(spec, env)}:\n"
+         "        return d\n    _check(d, spec, where)\n    return d\n", env)
+    return env["check"]
+
+
+_is_pose = _predicate(tuple((k, _NUMBER) for k in "xyzoat"))
+
+
 def _pose(value: Any, key: str) -> None:
     """`value` is null or an OatDict."""
-    if value is not None and (type(value) is not dict
-                              or any(type(value.get(k)) not in _NUMBER for k in "xyzoat")):
+    if value is not None and (type(value) is not dict or not _is_pose(value)):
         raise ValueError(f"field {key!r} is not a pose of numbers x y z o a t")
 
 
 _TRANSITION: Spec = (("cycle_id", _ID), ("source", (str,)), ("dest", (str,)),
                      ("trigger", (str,)))
 
-
-def _transition(d: dict[str, Any]) -> Transition:
-    _check(d, _TRANSITION)
-    return d  # type: ignore[return-value]
+_transition: Callable[[dict[str, Any]], Transition] = _compiled(_TRANSITION)
 
 
-def _plc(d: dict[str, Any]) -> PlcValues:
-    _check(d, (("values", (dict,)),))
-    return d  # type: ignore[return-value]
+_plc: Callable[[dict[str, Any]], PlcValues] = _compiled((("values", (dict,)),))
 
 
 _MOCAP: Spec = (("cycle_id", _ID),
@@ -364,8 +393,11 @@ _MOCAP: Spec = (("cycle_id", _ID),
                 ("frame", (int,)), ("t_source", _NUMBER), ("t_receive", _NUMBER))
 
 
+_mocap_fields = _compiled(_MOCAP)
+
+
 def _mocap(d: dict[str, Any]) -> MocapFrame:
-    _check(d, _MOCAP)
+    _mocap_fields(d)
     d["markers"] = frame_array(d.get("markers"))
     return d  # type: ignore[return-value]
 
@@ -385,48 +417,46 @@ _MEASUREMENT: Spec = (("pose", (list,)), ("labels", (list,)), ("residuals_mm", (
                       ("mean_markers", (dict,)), ("rejected", (list,)))
 
 
+_solution_fields = _compiled(_SOLUTION)
+_cycle_solution_fields = _compiled(_CYCLE_SOLUTION, "solution.")
+_measurement_fields = _compiled(_MEASUREMENT, "solution.casting.")
+
+
 def _solution(d: dict[str, Any]) -> Solution:
-    _check(d, _SOLUTION)
-    solution = d["solution"]
-    _check(solution, _CYCLE_SOLUTION, "solution.")
+    solution = _solution_fields(d)["solution"]
+    _cycle_solution_fields(solution)
     _pose(solution["oat"], "solution.oat")
-    _check(solution["casting"], _MEASUREMENT, "solution.casting.")
+    _measurement_fields(solution["casting"])
     return d  # type: ignore[return-value]
 
 
 _CALIBRATION: Spec = (("cycle_id", _ID), ("event", frozenset({"result", "active"})),
                       ("calibration", (dict, type(None))), ("error", (str, type(None))))
 
-
-def _calibration(d: dict[str, Any]) -> CalibrationEvent:
-    _check(d, _CALIBRATION)
-    return d  # type: ignore[return-value]
+_calibration: Callable[[dict[str, Any]], CalibrationEvent] = _compiled(_CALIBRATION)
 
 
 _ROBOT_LINE: Spec = (("cycle_id", _ID), ("direction", frozenset({"tx", "rx"})),
                      ("line", (str,)))
 
-
-def _robot_line(d: dict[str, Any]) -> RobotLine:
-    _check(d, _ROBOT_LINE)
-    return d  # type: ignore[return-value]
+_robot_line: Callable[[dict[str, Any]], RobotLine] = _compiled(_ROBOT_LINE)
 
 
 _ROBOT_LINK: Spec = (("since_ns", (int,)), ("until_ns", (int,)), ("pings", (int,)),
                     ("pongs", (int,)), ("worst_round_trip_s", (int, float, type(None))))
 
-
-def _robot_link(d: dict[str, Any]) -> RobotLink:
-    _check(d, _ROBOT_LINK)
-    return d  # type: ignore[return-value]
+_robot_link: Callable[[dict[str, Any]], RobotLink] = _compiled(_ROBOT_LINK)
 
 
 _MOTION: Spec = (("cycle_id", _ID), ("kind", frozenset({"move", "home", "stop"})),
                  ("seq", (int,)))
 
 
+_motion_fields = _compiled(_MOTION)
+
+
 def _motion(d: dict[str, Any]) -> Motion:
-    _check(d, _MOTION)
+    _motion_fields(d)
     _pose(d.get("oat", _MISSING), "oat")
     return d  # type: ignore[return-value]
 
@@ -434,10 +464,7 @@ def _motion(d: dict[str, Any]) -> Motion:
 _FAULT: Spec = (("cycle_id", _ID), ("code", (int,)), ("name", (str,)), ("reason", (str,)),
                 ("state", (str,)))
 
-
-def _fault(d: dict[str, Any]) -> Fault:
-    _check(d, _FAULT)
-    return d  # type: ignore[return-value]
+_fault: Callable[[dict[str, Any]], Fault] = _compiled(_FAULT)
 
 
 _OPTIONAL_TIME = (int, float, str, type(None), _Absent)
@@ -451,14 +478,18 @@ _SUMMARY: Spec = (("cycle_id", (str,)), ("result", frozenset({"ok", "fault", "ab
 _FAULT_INFO: Spec = (("reason", (str,)), ("name", (str, _Absent)), ("code", (int, _Absent)))
 
 
+_summary_fields = _compiled(_SUMMARY)
+_fault_info_fields = _compiled(_FAULT_INFO)
+
+
 def _summary(d: dict[str, Any]) -> CycleSummary:
-    _check(d, _SUMMARY)
+    _summary_fields(d)
     phases = d.get("phases")
     if phases and any(type(v) not in _NUMBER for v in phases.values()):
         raise ValueError("field 'phases' holds a value that is not a number of seconds")
     fault = d.get("fault")
     if fault is not None:
-        _check(fault, _FAULT_INFO)
+        _fault_info_fields(fault)
     _pose(d.get("motion"), "motion")
     return d  # type: ignore[return-value]
 
@@ -466,18 +497,12 @@ def _summary(d: dict[str, Any]) -> CycleSummary:
 _RECIPES: Spec = (("cycle_id", _ID), ("recipes_sha256", (str,)), ("previous_sha256", (str,)),
                   ("source", (str, type(None))), ("recipes_json", (str,)))
 
-
-def _recipes(d: dict[str, Any]) -> RecipeTable:
-    _check(d, _RECIPES)
-    return d  # type: ignore[return-value]
+_recipes: Callable[[dict[str, Any]], RecipeTable] = _compiled(_RECIPES)
 
 
 _CLOSED_LOOP: Spec = (("cycle_id", _ID), ("check", (dict,)))
 
-
-def _closed_loop(d: dict[str, Any]) -> ClosedLoopCheck:
-    _check(d, _CLOSED_LOOP)
-    return d  # type: ignore[return-value]
+_closed_loop: Callable[[dict[str, Any]], ClosedLoopCheck] = _compiled(_CLOSED_LOOP)
 
 
 TRANSITION = Codec(schemas.TRANSITION, _transition)

@@ -146,9 +146,8 @@ class RecordingReader:
         self.channels: dict[int, ChannelInfo] = {}
         self.library = ""
         self._schemas: dict[int, Schema] = {}
-        self._wanted: dict[int, str | None] = {}  # channel id -> topic, None when filtered
-        self._folded: dict[int, bytes] = {}  # chained channel id -> its topic, as hashed
-        self._sealing: set[int] = set()  # the channel ids of the cycle summaries
+        #: what the walk does with a channel's messages (a channel it skips has none)
+        self._routes: dict[int, _Route] = {}
         self._unknown_channels: Counter[int] = Counter()
 
     def run_metadata(self) -> RunMetadata | None:
@@ -318,11 +317,10 @@ class RecordingReader:
         a message is sliced only when delivered or folded, and built (as a plain tuple: a
         NamedTuple's own constructor is a Python call) only when delivered.
         """
-        wanted, report, append = self._wanted, self.report, out.append
+        routes, report, append = self._routes, self.report, out.append
         unpack, message, message_op, head = (_MESSAGE_RECORD.unpack_from, RecordedMessage,
                                              _MESSAGE_OP, _MESSAGE_HEAD)
         new = tuple.__new__
-        folded, sealing = self._folded, self._sealing
         if self.chain is not None:
             parts, seal, pack_head = self.chain.digest.parts, self.chain.seal, pack_header
         counts: dict[int, int] = {}
@@ -349,14 +347,14 @@ class RecordingReader:
                         first = log_time
                     if log_time > last:
                         last = log_time
-                    topic = wanted.get(channel_id)
-                    chained = folded.get(channel_id)
-                    if topic is None and chained is None and channel_id not in sealing:
+                    route = routes.get(channel_id)
+                    if route is None:
                         continue
+                    topic, chained, seals = route
                     body = data[start + head:pos]
                     if chained is not None:
                         parts += (chained, pack_head(log_time, length - head), body)
-                    elif channel_id in sealing:
+                    elif seals:
                         seal(body)
                     if topic is not None:
                         append(new(message, (topic, log_time, sequence, body)))
@@ -388,14 +386,21 @@ class RecordingReader:
             schema_encoding=schema.encoding if schema else "",
             schema_data=schema.data if schema else b"",
         )
-        wanted = self.topics is None or channel.topic in self.topics
-        self._wanted[channel.id] = channel.topic if wanted else None
-        self._folded.pop(channel.id, None)
-        self._sealing.discard(channel.id)
-        if self.chain is not None and channel.topic in CHAINED_TOPICS:
-            self._folded[channel.id] = channel.topic.encode()
-        elif self.chain is not None and channel.topic == schemas.CYCLE:
-            self._sealing.add(channel.id)
+        topic = channel.topic if self.topics is None or channel.topic in self.topics else None
+        chained = self.chain is not None and channel.topic in CHAINED_TOPICS
+        seals = self.chain is not None and channel.topic == schemas.CYCLE
+        self._routes.pop(channel.id, None)
+        if topic is not None or chained or seals:
+            self._routes[channel.id] = _Route(topic, channel.topic.encode() if chained else None,
+                                              seals)
+
+
+class _Route(NamedTuple):
+    """What the walk does with one channel's messages."""
+
+    topic: str | None  #: delivered under this topic (None: filtered out)
+    chained: bytes | None  #: folded into the chain, under this topic as hashed
+    seals: bool  #: a cycle summary: handed to the chain's `seal`
 
 
 _CHUNK_HEAD = struct.Struct("<QQQII")  # start and end time, uncompressed size and crc, ...
