@@ -733,7 +733,7 @@ def label_bodies(windows: Sequence[Sequence[ArrayLike]],
     for i, stacked in enumerate(stacks):
         if stacked is not None:
             shapes.setdefault(stacked[0].shape, []).append((i, stacked))
-    carried: dict[int, tuple[_Window, Fit | None, tuple[int, ...]]] = {}
+    carried: dict[int, Averaged | _Carried] = {}
     for (k, n, _), same in shapes.items():
         size = max(1, BATCH_DISTANCES // max(1, k * n * len(body.labels)))
         for start in range(0, len(same), size):
@@ -743,22 +743,25 @@ def label_bodies(windows: Sequence[Sequence[ArrayLike]],
             carried.update(zip((i for i, _ in group), found, strict=True))
     out: list[Averaged | MarkersInvalid] = []
     for i, frames in enumerate(windows):
+        first = carried.get(i)
+        if isinstance(first, Averaged):
+            out.append(first)
+            continue
         try:
-            out.append(_label_window(frames, stacks[i], body, carried.get(i)))
+            out.append(_label_window(frames, stacks[i], body, first))
         except MarkersInvalid as err:
             out.append(err)
     return out
 
 
 def _label_window(frames: Sequence[ArrayLike], stacked: tuple[FloatArray, BoolArray] | None,
-                  body: Body,
-                  first: tuple[_Window, Fit | None, tuple[int, ...]] | None) -> Averaged:
+                  body: Body, first: _Carried) -> Averaged:  # fmt: skip
     """`label_body` of one window, given what the carry from frame 0 made of it (`first`)."""
     total = len(frames)
     if total == 0:
         raise MarkersInvalid("no marker frames to measure")
     window, fit, included = first or (_Window.empty(total, len(body.labels)), None, ())
-    if stacked is not None and fit is None:  # the first frames need the full tree
+    if stacked is not None and first is None:  # the first frames need the full tree
         window = _Window.empty(total, len(body.labels))
         for k in range(total):
             labelled = _label_full([frames[k]], body)[0]
@@ -819,67 +822,157 @@ def _up_score(points: list[list[float]], candidate: tuple[int, ...], body: Body)
     return n[0] * up[0] + n[1] * up[1] + n[2] * up[2]
 
 
+def _prepare_first(windows: list[Sequence[ArrayLike]],
+                   stacks: list[tuple[FloatArray, BoolArray]], body: Body) -> list[_Frame]:
+    """`_prepare` of each window's frame 0. Windows whose frame 0 is whole (no padding) and
+    small enough for int bitsets share one array of distances, of ghost counts and of
+    masks, and one tree per distinct mask pattern (a recipe's clean frames repeat a few);
+    the others, and every refusal, go through `_prepare` itself, so the reasons are its."""
+    out: list[_Frame | None] = [None] * len(windows)
+    m = len(body.labels)
+    lane = [b for b, (cloud, real) in enumerate(stacks)
+            if m <= cloud.shape[1] <= 62 and real[0].all()]  # fmt: skip
+    if lane:
+        points = _stack([stacks[b][0][0] for b in lane])  # (B, N, 3), finite (`_stacked`)
+        d = _distances(points)
+        n = points.shape[1]
+        ghostly = (d < GHOST_TOLERANCES * body.tol).sum(axis=(1, 2)) > n  # beyond the diagonal
+        ok = np.abs(d[:, None, None] - body.distances[:, :, None, None]) <= body.tol
+        masks = (ok * np.left_shift(1, np.arange(n, dtype=np.int64))).sum(axis=-1)
+        trees: dict[bytes, list[tuple[int, ...]] | None] = {}
+        for row, b in enumerate(lane):
+            if ghostly[row]:
+                continue
+            key = masks[row].tobytes()
+            if key not in trees:
+                try:
+                    trees[key] = _tree(masks[row].tolist(), n, m)[0]
+                except MarkersInvalid:
+                    trees[key] = None  # too many labellings: `_prepare` says so
+            candidates = trees[key]
+            if candidates:
+                out[b] = _Frame(points[row], candidates)
+    return [f if f is not None else _prepare(windows[b][0], body, body.distances)
+            for b, f in enumerate(out)]
+
+
+#: A window carried from frame 0 (its frames, the fit of their mean, the frames in it),
+#: or None: the general path labels it
+_Carried = tuple[_Window, Fit, tuple[int, ...]] | None
+
+
 def _carry_from_first(windows: list[Sequence[ArrayLike]],
                       stacks: list[tuple[FloatArray, BoolArray]],
-                      body: Body) -> list[tuple[_Window, Fit | None, tuple[int, ...]]]:
+                      body: Body) -> list[Averaged | _Carried]:
     """The common case in one batched fit, for windows of one shape (K, N): in each, the
     labelling of frame 0 most likely to win (`_up_score`) is carried to every frame; the
     carried frames, their mean and frame 0's other candidate labellings of every window
     are fitted together, and frame 0's rows decide exactly as its full labelling would.
 
-    Per window: its frames labelled so, the fit of the mean and the frames in it (valid
-    when those are the frames used), or a fit of None when frame 0 does not settle it
-    that simply (the general path).
+    Per window: its Averaged when every frame carried, passed and agrees (`_settled`);
+    else its frames labelled so, the fit of the mean and the frames in it (valid when
+    those are the frames used); or None when frame 0 does not settle it that simply.
     """
     m = len(body.labels)
-    out: list[tuple[_Window, Fit | None, tuple[int, ...]]] = [
-        (_Window.empty(len(frames), m), None, ()) for frames in windows]  # fmt: skip
+    out: list[Averaged | _Carried] = [None] * len(windows)
     live: list[tuple[int, _Frame, tuple[int, ...], list[tuple[int, ...]]]] = []
-    for b, frames in enumerate(windows):
-        first = _prepare(frames[0], body, body.distances)
+    for b, first in enumerate(_prepare_first(windows, stacks, body)):
         if first.error is not None or not first.candidates:
             continue
-        listed = first.points.tolist()
-        candidates = sorted(first.candidates, key=lambda c: -_up_score(listed, c, body))
+        candidates = first.candidates
+        if len(candidates) > 1:
+            listed = first.points.tolist()
+            candidates = sorted(candidates, key=lambda c: -_up_score(listed, c, body))
         live.append((b, first, candidates[0], candidates[1:]))
     if not live:
         return out
     references = _stack([first.points[list(base)] for _, first, base, _ in live])
     clouds = _stack([stacks[b][0] for b, *_ in live]), _stack([stacks[b][1] for b, *_ in live])
     nearest, ok, carried = _carried(references, clouds, body)
-    total = carried.shape[1]
-    parts, starts = [], []
-    at = 0
-    for j, (_, first, _, others) in enumerate(live):
-        starts.append(at)
-        if not ok[j, 0]:
-            continue
-        parts += [first.points[np.array(others, dtype=np.intp).reshape(-1, m)], carried[j],
-                  _mean(carried[j][ok[j]])[None]]  # fmt: skip
-        at += len(others) + total + 1
-    if not parts:
+    lane = np.flatnonzero(ok[:, 0]).tolist()  # frame 0 carried to itself: its base labelling
+    if not lane:
         return out
-    fit = rot, trans, res, problems = _fit(body, np.concatenate(parts))
-    for j, (b, first, base, others) in enumerate(live):
-        if not ok[j, 0]:
-            continue
-        at = starts[j] + len(others)  # frame 0's row of the base labelling
-        try:
-            reference = _decide(_Frame(first.points, [*others, base]), body, fit,
-                                [*range(starts[j], at), at])  # fmt: skip
-        except MarkersInvalid:
-            continue
-        if reference.indices != base:
-            continue  # another labelling won: the general path
-        window = out[b][0]
-        passed = ok[j] & problems.passed[at:at + total]
-        window.points[passed] = carried[j][passed]
-        window.indices[passed] = nearest[j][passed]
-        window.labelled |= passed
-        end = at + total
-        included = tuple(range(total)) if ok[j].all() else tuple(np.flatnonzero(ok[j]).tolist())
-        out[b] = (window, (rot[end], trans[end], res[end], problems[end]), included)
+    total = carried.shape[1]
+    whole = ok[lane].all(axis=1)
+    means = np.empty((len(lane), m, 3))
+    means[whole] = carried[lane][whole].sum(axis=1) * (1.0 / total)  # `_mean` of each
+    for i in np.flatnonzero(~whole).tolist():
+        means[i] = _mean(carried[lane[i]][ok[lane[i]]])
+    others = [live[j][3] for j in lane]
+    rows = len(lane) * total  # then the means, then the other labellings of each frame 0
+    starts = np.cumsum([rows + len(lane), *(len(o) for o in others)]).tolist()
+    fit = _fit(body, np.concatenate(
+        [carried[lane].reshape(rows, m, 3), means,
+         *(live[j][1].points[np.array(o, dtype=np.intp).reshape(-1, m)] for j, o in
+           zip(lane, others, strict=True))]))  # fmt: skip
+    passed = fit[3].passed
+    frames_passed = np.asarray(passed[:rows].reshape(len(lane), total) & ok[lane])
+    settled: list[int] = []
+    for i, j in enumerate(lane):
+        b, first, base, other = live[j]
+        row = i * total  # frame 0's row of the base labelling
+        if other and passed[starts[i]:starts[i + 1]].any():
+            try:
+                chosen = _decide(_Frame(first.points, [*other, base]), body, fit,
+                                 [*range(starts[i], starts[i + 1]), row]).indices  # fmt: skip
+            except MarkersInvalid:
+                continue
+            if chosen != base:
+                continue  # another labelling won: the general path
+        elif not passed[row]:
+            continue  # no labelling of frame 0 passes: the general path says why
+        if frames_passed[i].all():
+            settled.append(i)
+        else:
+            out[b] = _carried_window(carried[j], nearest[j], frames_passed[i], ok[j],
+                                     _row(fit, rows + i))  # fmt: skip
+    found = _settled(body, [lane[i] for i in settled], carried, nearest, clouds[0],
+                     means[settled], [_row(fit, rows + i) for i in settled])  # fmt: skip
+    for i, averaged in zip(settled, found, strict=True):
+        j = lane[i]
+        out[live[j][0]] = averaged or _carried_window(carried[j], nearest[j], frames_passed[i],
+                                                      ok[j], _row(fit, rows + i))  # fmt: skip
     return out
+
+
+def _row(fit: tuple[FloatArray, FloatArray, FloatArray, _Problems], row: int) -> Fit:
+    rot, trans, res, problems = fit
+    return rot[row], trans[row], res[row], problems[row]
+
+
+def _carried_window(carried: FloatArray, nearest: IntArray, passed: BoolArray, ok: BoolArray,
+                    fit: Fit) -> _Carried:  # fmt: skip
+    """One window's carry (frames (K, M, 3), indices (K, M), which passed, which carried)
+    as `_label_window` continues it."""
+    total, m = nearest.shape
+    window = _Window.empty(total, m)
+    window.points[passed], window.indices[passed] = carried[passed], nearest[passed]
+    window.labelled |= passed
+    included = tuple(range(total)) if ok.all() else tuple(np.flatnonzero(ok).tolist())
+    return window, fit, included
+
+
+def _settled(body: Body, windows: list[int], carried: FloatArray, nearest: IntArray,
+             clouds: FloatArray, means: FloatArray, fits: list[Fit]) -> list[Averaged | None]:
+    """Windows (rows of `carried` (L, K, M, 3), `nearest` (L, K, M), `clouds` (L, K, N, 3))
+    whose every frame carried and passed, averaged together: `_average` and `_leftovers`
+    of each, the same numbers (one window's are its own rows of the batch). Each one's
+    Averaged, or None when its frames do not all agree (`_label_window` says what then)."""
+    if not windows:
+        return []
+    pts = carried[windows]
+    total = pts.shape[1]
+    ordered = np.sort(pts, axis=1)
+    median = 0.5 * (ordered[:, total // 2] + ordered[:, (total - 1) // 2])
+    off = np.sqrt(((pts - median[:, None]) ** 2).sum(axis=-1)).max(axis=-1)
+    agree = (off <= body.tol).all(axis=1).tolist()
+    index = nearest[windows]
+    left = clouds[windows]  # a copy (NaN padding)
+    left[np.arange(len(windows))[:, None, None], np.arange(total)[:, None], index] = np.nan
+    used = tuple(range(total))
+    return [Averaged(body.labels, means[i], used, total, (), tuple(map(tuple, consumed)),
+                     Leftovers(used, left[i]), fits[i]) if agree[i] else None
+            for i, consumed in enumerate(index.tolist())]  # fmt: skip
 
 
 def _average(window: _Window, body: Body, need: int) -> tuple[
@@ -975,7 +1068,7 @@ def second_instance(leftovers: Leftovers, body: Body) -> str | None:
     dm = body.pair_distances
     reach = body.radius + tol
     cloud = leftovers.points
-    if min(cloud.shape[:2]) == 0 or np.count_nonzero(~np.isnan(cloud[..., 0]), axis=-1).max() < 2:
+    if min(cloud.shape[:2]) == 0 or (~np.isnan(cloud[..., 0])).sum(axis=-1).max() < 2:
         return None  # no frame has two points left
     if area is not None:  # too far from the area to be part of a body inside it
         far = ~(area.distance(cloud) <= reach)

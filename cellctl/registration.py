@@ -31,6 +31,8 @@ Method = Literal["kabsch", "paper"]
 
 #: A construction axis shorter than this fraction of the marker spread is degenerate.
 _DEGENERATE = 1e-9
+#: Below this many matrices `_det` uses np.linalg.det.
+_SMALL_BATCH = 64
 
 
 def _cross(a: FloatArray, b: FloatArray) -> FloatArray:
@@ -47,6 +49,18 @@ def _unit(v: FloatArray, scale: FloatArray) -> FloatArray:
     norm = np.linalg.norm(v, axis=-1, keepdims=True)
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.where(norm > _DEGENERATE * scale, v / norm, np.nan)
+
+
+def _det(m: FloatArray) -> FloatArray:
+    """Determinants of (..., 3, 3), for the sign of orthogonal matrices' (+-1, far from 0):
+    by cofactors in a large batch (ten times cheaper there than np.linalg.det's LU), by
+    np.linalg.det in a small one (its fixed cost is lower)."""
+    if m.size < 9 * _SMALL_BATCH:
+        return np.asarray(np.linalg.det(m))
+    a, b, c = m[..., 0, 0], m[..., 0, 1], m[..., 0, 2]
+    d, e, f = m[..., 1, 0], m[..., 1, 1], m[..., 1, 2]
+    g, h, i = m[..., 2, 0], m[..., 2, 1], m[..., 2, 2]
+    return np.asarray(a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g))
 
 
 def kabsch_batch(
@@ -72,7 +86,7 @@ def kabsch_batch(
     v = np.swapaxes(vt, -1, -2)
     ut = np.swapaxes(u, -1, -2)
     # Reflection fix: flip the least singular direction when det(V U^T) = -1.
-    d = np.linalg.det(v @ ut)
+    d = _det(v @ ut)
     v[..., :, 2] *= np.where(d < 0, -1.0, 1.0)[..., None]
     r = v @ ut
     # Rank < 2 (collinear or coincident points): the rotation is not determined.
