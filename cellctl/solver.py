@@ -20,7 +20,7 @@ import json
 import math
 import re
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from datetime import UTC, datetime
 from typing import Any
 
@@ -70,6 +70,7 @@ __all__ = [
     "resolve_batch",
     "solve_cycle",
     "solve_cycles",
+    "solve_motions",
     "tool_target",
 ]
 
@@ -191,26 +192,34 @@ class Measurement:
         }
 
 
-def _registered(avg: Averaged, body: Body, cfg: SolverConfig) -> Measurement:
-    """Register a body's averaged markers; raises MarkersInvalid when they fail the checks.
+def _pose(avg: Averaged, body: Body, cfg: SolverConfig) -> tuple[FloatArray, FloatArray,
+                                                                  FloatArray]:  # fmt: skip
+    """Register a body's averaged markers: `(R_C_body, t_C_body, residuals)`; raises
+    MarkersInvalid when they fail the checks.
 
     The markers are judged by their least-squares fit whatever the method (a check
-    of the markers, not of the construction); the pose and residuals reported are
-    those of `cfg.method`.
+    of the markers, not of the construction); the pose and residuals are those of
+    `cfg.method`.
     """
     rotation, translation, residuals, problem = avg.fit or fit_checked(avg.points, body)
-    residuals = residuals.copy()
     if problem is not None:
         raise MarkersInvalid(f"averaged markers: {problem}")
-    pose = Transform(rotation, translation)
+    order = _role_order(body.labels, cfg.method)
+    if order is None:
+        return rotation, translation, residuals
+    pose, in_roles = register(body.model[order], avg.points[order], cfg.method)
+    residuals = residuals.copy()
+    residuals[order] = in_roles
+    return pose.rotation, pose.translation, residuals
+
+
+def _measurement(avg: Averaged, body: Body, rotation: FloatArray, translation: FloatArray,
+                 residuals: FloatArray) -> Measurement:  # fmt: skip
+    """The Measurement of a body's averaged markers registered as `_pose` gives them."""
     labels = body.labels
-    order = _role_order(labels, cfg.method)
-    if order is not None:
-        pose, in_roles = register(body.model[order], avg.points[order], cfg.method)
-        residuals[order] = in_roles
     values = residuals.tolist()
     return Measurement(
-        pose=pose,
+        pose=Transform(rotation, translation),
         labels=labels,
         residuals_mm=dict(zip(labels, values, strict=True)),
         rms_mm=math.sqrt(sum(v * v for v in values) / len(values)),
@@ -236,7 +245,7 @@ def measure_body(frames: Sequence[ArrayLike], body: Body,
     """`measure` of a `Body`, with what it left of the used frames: the next known body
     (the casting, after the tool) is labelled among these. Raises MarkersInvalid."""
     avg = label_body(frames, body)
-    return _registered(avg, body, cfg), avg.leftovers
+    return _measurement(avg, body, *_pose(avg, body, cfg)), avg.leftovers
 
 
 # --- calibration ------------------------------------------------------------------
@@ -540,47 +549,101 @@ def solve_cycle(
     """
     calibration.check_matches(cfg)
     body = Body.of(recipe.markers, cfg.solver, recipe.tolerance, work_region(cfg, calibration))
-    return _solved(label_body(frames, body), body, recipe, calibration, cfg)
+    solved = _Solved.of(label_body(frames, body), body, cfg.solver)
+    cal = calibration.T_C_R0
+    rotation, translation = motions_batch(cal.rotation, cal.translation, solved.rotation,
+                                          solved.translation, tool_target(recipe, cfg.tool))
+    return solved.limited(Transform(rotation, translation), cfg).solution()
 
 
 def solve_cycles(windows: Sequence[Sequence[ArrayLike]], recipe: Recipe,
                  calibration: Calibration, cfg: CellConfig) -> list[CycleSolution | CellFault]:
     """`solve_cycle` of each window, its solution or the fault it raises: the same answers,
-    the windows labelled together (`label_bodies`), for replay --full."""
+    the windows labelled together (`label_bodies`) and chained in one `motions_batch`."""
+    return [s if isinstance(s, CellFault) else s.solution()
+            for s in _solve_together(windows, recipe, calibration, cfg)]
+
+
+def solve_motions(windows: Sequence[Sequence[ArrayLike]], recipe: Recipe,
+                  calibration: Calibration, cfg: CellConfig) -> list[Transform | CellFault]:
+    """The motion `solve_cycle` gives each window, or the fault it raises: `solve_cycles`
+    without each solution's record (the measurement, the angles), for replay --full,
+    which compares the motion alone."""
+    return [s if isinstance(s, CellFault) else s.chained()
+            for s in _solve_together(windows, recipe, calibration, cfg)]
+
+
+@dataclass(frozen=True, eq=False)
+class _Solved:
+    """A casting labelled and registered (`_pose`), with its motion once chained."""
+
+    avg: Averaged
+    body: Body
+    rotation: FloatArray
+    translation: FloatArray
+    residuals: FloatArray
+    motion: Transform | None = None
+
+    @classmethod
+    def of(cls, avg: Averaged, body: Body, cfg: SolverConfig) -> _Solved:
+        """The second-casting check and the registration; raises MarkersInvalid."""
+        ambiguous = second_instance(avg.leftovers, body)
+        if ambiguous is not None:
+            raise MarkersInvalid(ambiguous)
+        return cls(avg, body, *_pose(avg, body, cfg))
+
+    def limited(self, motion: Transform, cfg: CellConfig) -> _Solved:
+        """With its motion, which must be within the limits: else SolutionOutOfLimits."""
+        solved = replace(self, motion=motion)
+        try:
+            check_limits(motion, cfg.limits)
+        except OutOfLimits as err:
+            raise SolutionOutOfLimits(err.reason, solved.solution()) from None
+        return solved
+
+    def chained(self) -> Transform:
+        """The motion (`limited` gives it)."""
+        assert self.motion is not None, "chained by `limited` first"
+        return self.motion
+
+    def solution(self) -> CycleSolution:
+        motion = self.chained()
+        return CycleSolution(casting=_measurement(self.avg, self.body, self.rotation,
+                                                  self.translation, self.residuals),
+                             motion=motion, oat=motion.to_oat(), rpy=motion.to_rpy())  # fmt: skip
+
+
+def _solve_together(windows: Sequence[Sequence[ArrayLike]], recipe: Recipe,
+                    calibration: Calibration, cfg: CellConfig) -> list[_Solved | CellFault]:
+    """`solve_cycle` of each window up to its solution's record: the windows labelled
+    together, the poses chained in one `motions_batch` (each row as it alone gives it)."""
     try:
         calibration.check_matches(cfg)
     except CalibrationInvalid as fault:
         return [fault] * len(windows)
     body = Body.of(recipe.markers, cfg.solver, recipe.tolerance, work_region(cfg, calibration))
-    out: list[CycleSolution | CellFault] = []
+    out: list[_Solved | CellFault] = []
     for avg in label_bodies(windows, body):
         try:
             if isinstance(avg, MarkersInvalid):
                 raise avg
-            out.append(_solved(avg, body, recipe, calibration, cfg))
+            out.append(_Solved.of(avg, body, cfg.solver))
         except CellFault as fault:
             out.append(fault)
-    return out
-
-
-def _solved(avg: Averaged, body: Body, recipe: Recipe, calibration: Calibration,
-            cfg: CellConfig) -> CycleSolution:  # fmt: skip
-    """The rest of `solve_cycle` once the casting is labelled: the second-casting check,
-    registration, the chain and the limits."""
-    ambiguous = second_instance(avg.leftovers, body)
-    if ambiguous is not None:
-        raise MarkersInvalid(ambiguous)
-    m = _registered(avg, body, cfg.solver)
+    posed = [(k, s) for k, s in enumerate(out) if isinstance(s, _Solved)]
+    if not posed:
+        return out
     cal = calibration.T_C_R0
-    rotation, translation = motions_batch(cal.rotation, cal.translation, m.pose.rotation,
-                                          m.pose.translation, tool_target(recipe, cfg.tool))
-    motion = Transform(rotation, translation)
-    solution = CycleSolution(casting=m, motion=motion, oat=motion.to_oat(), rpy=motion.to_rpy())
-    try:
-        check_limits(motion, cfg.limits)
-    except OutOfLimits as err:
-        raise SolutionOutOfLimits(err.reason, solution) from None
-    return solution
+    rotation, translation = motions_batch(cal.rotation, cal.translation,
+                                          np.stack([s.rotation for _, s in posed]),
+                                          np.stack([s.translation for _, s in posed]),
+                                          tool_target(recipe, cfg.tool))  # fmt: skip
+    for (k, solved), r, t in zip(posed, rotation, translation, strict=True):
+        try:
+            out[k] = solved.limited(Transform(r, t), cfg)
+        except CellFault as fault:
+            out[k] = fault
+    return out
 
 
 # --- batch re-solve (replay) ------------------------------------------------------

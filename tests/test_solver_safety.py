@@ -26,7 +26,7 @@ from cellctl.labelling import (
     rms_limit,
     second_instance,
 )
-from cellctl.solver import Calibration, calibrate, solve_cycle, solve_cycles
+from cellctl.solver import Calibration, calibrate, solve_cycle, solve_cycles, solve_motions
 from cellctl.transform import Transform
 
 VALVE = {"A": (-150.0, 0.0, 0.0), "B": (150.0, 0.0, 0.0), "C": (0.0, 150.0, 0.0)}
@@ -347,8 +347,10 @@ def _same_answer(alone: Any, together: Any) -> None:
 
 def test_windows_solved_together_give_each_its_own_answer() -> None:
     """`solve_cycles` over a mix of windows (clean, strays, markers hidden in some or all
-    frames, frames of other sizes, empty frames, none, a ghost, a NaN, two castings, a
-    casting out of limits) gives every window exactly what `solve_cycle` gives it."""
+    frames or in frame 0, frames of other sizes, empty frames, none, a ghost in every frame
+    or in frame 0, a NaN, two castings, a casting out of limits, a body that moved a little
+    or far) gives every window exactly what `solve_cycle` gives it, and
+    `solve_motions` its motion or fault."""
     rng = np.random.default_rng(12)
     cfg = make_cfg()
     cal = calibration(cfg, rng)
@@ -375,13 +377,30 @@ def test_windows_solved_together_give_each_its_own_answer() -> None:
     windows.append(window(rng, [casting(0, 0, 0).apply(model)[:2],
                                 casting(480, 180, 30).apply(model)]))  # fmt: skip
     windows.append(window(rng, [casting(5000.0, 0.0, 0.0).apply(model)]))  # out of limits
+    short_first = window(rng, [pose.apply(model)], strays=2)
+    short_first[0] = short_first[0][:3]  # frame 0 may lack a marker: labelled from frame 1
+    windows.append(short_first)
+    ghost_first = window(rng, [pose.apply(model)], strays=0)
+    ghost_first[0] = np.vstack([ghost_first[0], ghost[None]])
+    windows.append(ghost_first)
+    # the body moved: within the tolerance of frame 0 both ways, so every frame carries but
+    # the minority side is dropped; or far after frame 3, so the 6 frames after the move are
+    # labelled fully, not carried, and the 4 before it dropped
+    for shifts in ([0.0] + [3.0] * 5 + [-3.0] * 4, [0.0] * 4 + [20.0] * 6):
+        shaken = window(rng, [pose.apply(model)], strays=0)
+        windows.append([f + [dx, 0.0, 0.0] for f, dx in zip(shaken, shifts, strict=True)])
     found = solve_cycles(windows, recipe, cal, cfg)
-    assert len(found) == len(windows)
-    for frames, together in zip(windows, found, strict=True):
+    motions = solve_motions(windows, recipe, cal, cfg)
+    assert len(found) == len(windows) == len(motions)
+    for frames, together, motion in zip(windows, found, motions, strict=True):
         try:
             alone: Any = solve_cycle(frames, recipe, cal, cfg)
         except CellFault as fault:
             alone = fault
         _same_answer(alone, together)
+        if isinstance(together, CellFault):
+            assert type(motion) is type(together) and str(motion) == str(together)
+        else:
+            assert np.array_equal(motion.matrix(), together.motion.matrix())
     kinds = {type(f).__name__ for f in found}
     assert {"CycleSolution", "MarkersInvalid", "SolutionOutOfLimits"} <= kinds

@@ -8,7 +8,7 @@ again within 1e-6 mm / 1e-6 deg, and a solver fault must come out with the same 
 Two ways to re-solve, with the same verdicts:
 
 - full (`solve_cycle`; the cycles of one recipe and calibration together through
-  `solve_cycles`, the same answers): labelling, averaging, registration, limits;
+  `solve_motions`, the same answers): labelling, averaging, registration, limits;
   what today's solver makes of the raw frames.
 - batch (the default, for speed): the frames the record says were used are matched
   to the recorded labelled means (nearest point, within the labelling tolerance),
@@ -39,7 +39,7 @@ from cellctl.solver import (
     check_limits,
     resolve_batch,
     solve_cycle,
-    solve_cycles,
+    solve_motions,
 )
 from cellctl.transform import FloatArray, Transform
 from cellctl.transform_batch import matrices_from_oat, rotation_angles_deg
@@ -139,8 +139,8 @@ class Verifier:
             for i, check in _batch(group):
                 checks[i] = check
         for jobs in together.values():
-            for (i, job), outcome in zip(jobs, _solve_together([j for _, j in jobs]), strict=True):
-                checks[i] = judge(job.cycle, outcome, "re-solved")
+            for (i, _), check in zip(jobs, _solve_together([j for _, j in jobs]), strict=True):
+                checks[i] = check
         return [c if c is not None else (Verdict.UNVERIFIABLE, "not checked") for c in checks]
 
     def _job(self, cycle: CycleRecord) -> _Job | Check:
@@ -266,13 +266,21 @@ def _plain(job: _Job) -> bool:
             and job.recipe is not None and isinstance(job.calibration, Calibration))
 
 
-def _solve_together(jobs: list[_Job]) -> list[Outcome]:
-    """`_solve` of plain jobs sharing config, recipe and calibration, in one `solve_cycles`."""
+def _solve_together(jobs: list[_Job]) -> list[Check]:
+    """`judge` of `_solve` of plain jobs sharing config, recipe and calibration: solved in
+    one `solve_motions`, the motions compared with the MOVEs sent all at once."""
     first = jobs[0]
     assert first.recipe is not None and isinstance(first.calibration, Calibration)
-    found = solve_cycles([job.frames for job in jobs], first.recipe, first.calibration,
-                         first.config)  # fmt: skip
-    return [s if isinstance(s, CellFault) else s.motion for s in found]
+    found = solve_motions([job.frames for job in jobs], first.recipe, first.calibration,
+                          first.config)  # fmt: skip
+    moved = [(k, o) for k, o in enumerate(found) if isinstance(o, Transform)]
+    as_sent = np.zeros(len(found), dtype=bool)
+    if moved:
+        as_sent[[k for k, _ in moved]] = _matches_sent(
+            [jobs[k].cycle for k, _ in moved], np.stack([m.rotation for _, m in moved]),
+            np.stack([m.translation for _, m in moved]))  # fmt: skip
+    return [_judge_sent(job.cycle, outcome, sent, "re-solved")
+            for job, outcome, sent in zip(jobs, found, as_sent.tolist(), strict=True)]
 
 
 def _solve(job: _Job) -> Outcome:
@@ -446,7 +454,7 @@ def _batch(group: list[_Fast]) -> list[tuple[int, Check]]:
     assert len(means) == len(group), "batch cycles have their means"
     motions = resolve_batch(np.stack(means), first.recipe, first.calibration, first.config)
     finite = np.asarray(np.isfinite(motions.rotation).all(axis=(1, 2)))
-    as_sent = _matches_sent(group, motions.rotation, motions.translation)
+    as_sent = _matches_sent([f.job.cycle for f in group], motions.rotation, motions.translation)
     out: list[tuple[int, Check]] = []
     for k, fast in enumerate(group):
         if not finite[k]:
@@ -458,14 +466,7 @@ def _batch(group: list[_Fast]) -> list[tuple[int, Check]]:
             check_limits(motion, fast.job.config.limits)
         except OutOfLimits as fault:
             outcome = fault
-        cycle = fast.job.cycle
-        if as_sent[k] and outcome is motion:  # what `judge` finds, without its per-cycle algebra
-            move = cycle.move()
-            assert move is not None and move["oat"] is not None
-            problem = line_problem(cycle, move["oat"])
-            check = (Verdict.MISMATCH, problem) if problem else (Verdict.VERIFIED, _BATCH_HOW)
-        else:
-            check = judge(cycle, outcome, _BATCH_HOW)
+        check = _judge_sent(fast.job.cycle, outcome, bool(as_sent[k]), _BATCH_HOW)
         confirmed = check[0] in (Verdict.VERIFIED, Verdict.FAULT_REPRODUCED)
         out.append((fast.index, check if confirmed else _full(fast.job)))
     return out
@@ -474,15 +475,26 @@ def _batch(group: list[_Fast]) -> list[tuple[int, Check]]:
 _BATCH_HOW = "re-solved (batch)"
 
 
-def _matches_sent(group: list[_Fast], rotation: FloatArray,
+def _judge_sent(cycle: CycleRecord, outcome: Outcome, as_sent: bool, how: str) -> Check:
+    """`judge`, told whether the outcome is a motion equal to the MOVE recorded within half
+    the tolerances (`_matches_sent`): then what `judge` finds, without its per-cycle algebra."""
+    if not as_sent or isinstance(outcome, CellFault):
+        return judge(cycle, outcome, how)
+    move = cycle.move()
+    assert move is not None and move["oat"] is not None
+    problem = line_problem(cycle, move["oat"])
+    return (Verdict.MISMATCH, problem) if problem else (Verdict.VERIFIED, how)
+
+
+def _matches_sent(cycles: list[CycleRecord], rotation: FloatArray,
                   translation: FloatArray) -> FloatArray:
     """Per cycle: the re-solved motion (rotation (B, 3, 3), translation (B, 3)) equals the
     MOVE recorded within half the tolerances, all cycles at once. Half: the same test done
     one cycle at a time (`judge`) rounds differently, but never by that much, so a True here
     is a True there; anything else is left to `judge`."""
-    oat = np.full((len(group), 6), np.nan)
-    for k, fast in enumerate(group):
-        move = fast.job.cycle.move()
+    oat = np.full((len(cycles), 6), np.nan)
+    for k, cycle in enumerate(cycles):
+        move = cycle.move()
         recorded = move.get("oat") if move else None
         if isinstance(recorded, dict):
             with contextlib.suppress(KeyError, TypeError, ValueError):  # judge tells what it is
@@ -491,4 +503,3 @@ def _matches_sent(group: list[_Fast], rotation: FloatArray,
     dt = np.linalg.norm(oat[:, :3] - translation, axis=-1)
     dr = rotation_angles_deg(np.swapaxes(sent, -1, -2) @ rotation)
     return np.asarray((dt <= 0.5 * TOLERANCE_MM) & (dr <= 0.5 * TOLERANCE_DEG))
-
