@@ -388,7 +388,7 @@ def test_windows_solved_together_give_each_its_own_answer() -> None:
     # labelled fully, not carried, and the 4 before it dropped
     for shifts in ([0.0] + [3.0] * 5 + [-3.0] * 4, [0.0] * 4 + [20.0] * 6):
         shaken = window(rng, [pose.apply(model)], strays=0)
-        windows.append([f + [dx, 0.0, 0.0] for f, dx in zip(shaken, shifts, strict=True)])
+        windows.append([f + np.array([dx, 0.0, 0.0]) for f, dx in zip(shaken, shifts, strict=True)])
     found = solve_cycles(windows, recipe, cal, cfg)
     motions = solve_motions(windows, recipe, cal, cfg)
     assert len(found) == len(windows) == len(motions)
