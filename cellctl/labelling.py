@@ -568,6 +568,9 @@ def _label_full(frames: Sequence[ArrayLike], body: Body) -> list[Labelled | Mark
     """The interpretation tree on each frame; every candidate of every frame in one fit."""
     dm = body.distances
     work = [_prepare(f, body, dm) for f in frames]
+    refused = [w.error for w in work if w.error is not None]
+    if len(refused) == len(work):  # every frame refused by `_prepare`: nothing to fit
+        return list(refused)
     pool = np.concatenate([np.zeros((0, 3)), *(w.points for w in work)])
     offsets = np.cumsum([0, *(len(w.points) for w in work)])
     index = [

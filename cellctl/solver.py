@@ -20,7 +20,7 @@ import json
 import math
 import re
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from datetime import UTC, datetime
 from typing import Any
 
@@ -594,7 +594,8 @@ class _Solved:
 
     def limited(self, motion: Transform, cfg: CellConfig) -> _Solved:
         """With its motion, which must be within the limits: else SolutionOutOfLimits."""
-        solved = replace(self, motion=motion)
+        solved = _Solved(self.avg, self.body, self.rotation, self.translation, self.residuals,
+                         motion)  # fmt: skip
         try:
             check_limits(motion, cfg.limits)
         except OutOfLimits as err:
