@@ -61,6 +61,8 @@ MAX_TREE_NODES = 20000
 MAX_POINTS = 256
 #: Two points closer than this many labelling tolerances could both pass for one ball.
 GHOST_TOLERANCES = 2.0
+#: Up to this many points a frame's masks are int64 bitsets (beyond, Python ints).
+INT_MASK_POINTS = 62
 #: `label_bodies` carries at most this many marker-to-point distances in one array.
 BATCH_DISTANCES = 1 << 18
 
@@ -332,7 +334,7 @@ def _masks(d: FloatArray, dm: FloatArray, tol: float) -> list[list[list[int]]]:
     distance |m_k - m_i| within tol."""
     n = len(d)
     ok = np.abs(d[None, None] - dm[:, :, None, None]) <= tol
-    if n <= 62:
+    if n <= INT_MASK_POINTS:
         weights = np.left_shift(1, np.arange(n, dtype=np.int64))
         masks: list[list[list[int]]] = (ok * weights).sum(axis=-1).tolist()
         return masks
@@ -834,7 +836,7 @@ def _prepare_first(windows: list[Sequence[ArrayLike]],
     out: list[_Frame | None] = [None] * len(windows)
     m = len(body.labels)
     lane = [b for b, (cloud, real) in enumerate(stacks)
-            if m <= cloud.shape[1] <= 62 and real[0].all()]  # fmt: skip
+            if m <= cloud.shape[1] <= INT_MASK_POINTS and real[0].all()]  # fmt: skip
     if lane:
         points = _stack([stacks[b][0][0] for b in lane])  # (B, N, 3), finite (`_stacked`)
         d = _distances(points)
