@@ -123,8 +123,12 @@ def test_rx_ry_rz_order_would_be_a_different_rotation() -> None:
 def test_batched_angles_match_the_single_ones(triples: list[tuple[float, float, float]]) -> None:
     poses = [Transform.from_oat(0, 0, 0, *t) for t in triples]
     rotations = np.stack([p.rotation for p in poses])
-    np.testing.assert_allclose(oat_angles(rotations), [p.to_oat()[3:] for p in poses], atol=0)
-    np.testing.assert_allclose(rpy_angles(rotations), [p.to_rpy()[3:] for p in poses], atol=0)
+    # The same formulas, but numpy's sin/cos are SIMD kernels (AVX-512 here) that may
+    # differ from libm's by an ulp: equal to rounding, not bitwise.
+    np.testing.assert_allclose(oat_angles(rotations), [p.to_oat()[3:] for p in poses],
+                               rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(rpy_angles(rotations), [p.to_rpy()[3:] for p in poses],
+                               rtol=1e-12, atol=1e-12)
 
 
 pose6 = st.tuples(coord, coord, coord, angle, tilt_a, angle)
