@@ -31,6 +31,7 @@ was wrong; no numpy error escapes.
 from __future__ import annotations
 
 import functools
+import itertools
 import math
 from collections import Counter
 from collections.abc import Sequence
@@ -329,14 +330,21 @@ def _ghost_problem(d: FloatArray, tol: float) -> str | None:
     )
 
 
+@functools.lru_cache(maxsize=INT_MASK_POINTS)
+def _bit_weights(n: int) -> IntArray:
+    """2**i for points i < n (n <= INT_MASK_POINTS): a boolean row `@` it is its bitset."""
+    weights = np.left_shift(1, np.arange(n, dtype=np.int64))
+    weights.flags.writeable = False
+    return weights
+
+
 def _masks(d: FloatArray, dm: FloatArray, tol: float) -> list[list[list[int]]]:
     """`masks[k][i][a]`: bitset of the points whose distance to point a matches model
     distance |m_k - m_i| within tol."""
     n = len(d)
     ok = np.abs(d[None, None] - dm[:, :, None, None]) <= tol
     if n <= INT_MASK_POINTS:
-        weights = np.left_shift(1, np.arange(n, dtype=np.int64))
-        masks: list[list[list[int]]] = (ok * weights).sum(axis=-1).tolist()
+        masks: list[list[list[int]]] = (ok @ _bit_weights(n)).tolist()
         return masks
     packed = np.packbits(ok, axis=-1, bitorder="little")  # Python ints of any width
     return [[[int.from_bytes(row.tobytes(), "little") for row in rows] for rows in pair]
@@ -843,7 +851,7 @@ def _prepare_first(windows: list[Sequence[ArrayLike]],
         n = points.shape[1]
         ghostly = (d < GHOST_TOLERANCES * body.tol).sum(axis=(1, 2)) > n  # beyond the diagonal
         ok = np.abs(d[:, None, None] - body.distances[:, :, None, None]) <= body.tol
-        masks = (ok * np.left_shift(1, np.arange(n, dtype=np.int64))).sum(axis=-1)
+        masks = ok @ _bit_weights(n)
         trees: dict[bytes, list[tuple[int, ...]] | None] = {}
         for row, b in enumerate(lane):
             if ghostly[row]:
@@ -905,7 +913,7 @@ def _carry_from_first(windows: list[Sequence[ArrayLike]],
         means[i] = _mean(carried[lane[i]][ok[lane[i]]])
     others = [live[j][3] for j in lane]
     rows = len(lane) * total  # then the means, then the other labellings of each frame 0
-    starts = np.cumsum([rows + len(lane), *(len(o) for o in others)]).tolist()
+    starts = list(itertools.accumulate([rows + len(lane), *(len(o) for o in others)]))
     fit = _fit(body, np.concatenate(
         [carried[lane].reshape(rows, m, 3), means,
          *(live[j][1].points[np.array(o, dtype=np.intp).reshape(-1, m)] for j, o in

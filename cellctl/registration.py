@@ -87,7 +87,7 @@ def kabsch_batch(
     ut = np.swapaxes(u, -1, -2)
     # Reflection fix: flip the least singular direction when det(V U^T) = -1.
     d = _det(v @ ut)
-    v[..., :, 2] *= np.where(d < 0, -1.0, 1.0)[..., None]
+    v[..., :, 2] *= np.copysign(1.0, d)[..., None]
     r = v @ ut
     # Rank < 2 (collinear or coincident points): the rotation is not determined.
     ok = s[..., 1] > _DEGENERATE * np.maximum(s[..., 0], 1e-300)
