@@ -62,7 +62,7 @@ TARGET_MM, TARGET_DEG = 0.5, 0.12
 
 
 def reference_cell(frames: int) -> CellConfig:
-    base = with_tool_markers(load_config(example_config_path(), log_warnings=False), TOOL)
+    base = with_tool_markers(load_config(example_config_path()), TOOL)
     verify = base.verify.model_copy(update={"frames": frames})
     return base.model_copy(update={"verify": verify})
 

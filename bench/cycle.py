@@ -76,7 +76,7 @@ def reference(closed_loop: bool, work: Path) -> CellConfig:
     """The reference cell, or with `closed_loop` the demo's closed-loop one."""
     if closed_loop:
         return closed_loop_reference(work)
-    return load_config(example_config_path(), log_warnings=False)
+    return load_config(example_config_path())
 
 
 def cell_side(conn: Connection, cycles: int, seed: int, closed_loop: bool) -> None:

@@ -202,7 +202,7 @@ def bench_cycle(rng: np.random.Generator, runs: int, strays: int = 5) -> None:
 def false_refusals(rng: np.random.Generator, trials: int) -> None:
     """Clean windows of every reference recipe (examples/cell.toml), with and without
     strays: how often are they refused? (target < 0.1 %)"""
-    cfg = load_config(example_config_path(), log_warnings=False)
+    cfg = load_config(example_config_path())
     cal = calibrate(frames_of(rng, HOME, cfg.calibration.rod.points(), 100, 0.4), cfg)
     print(f"\nfalse refusals of clean windows (K={cfg.solver.measure_frames}, sigma "
           f"{cfg.solver.marker_sigma}, casting area +/-150 mm, any yaw, tilt <= 5 deg), "

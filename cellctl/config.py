@@ -23,7 +23,6 @@ from pathlib import Path
 from typing import Annotated, Any, Literal, get_args, get_origin
 
 import numpy as np
-import structlog
 from pydantic import (
     BaseModel,
     BeforeValidator,
@@ -851,12 +850,11 @@ def _read_text(path: Path) -> str:
         raise ConfigError(path, [f"not UTF-8 text (byte {err.start})"]) from None
 
 
-def load_config(path: str | Path, log_warnings: bool = True) -> CellConfig:
+def load_config(path: str | Path) -> CellConfig:
     """Read and validate a cell TOML file; raises ConfigError (never half a config).
 
     The result's `source` holds the file text (see `CellConfig.provenance`). Layout
-    warnings (see `layout_warnings`) are logged, not raised, unless `log_warnings` is
-    False (for callers that print them themselves).
+    warnings (`layout_warnings`) are the caller's to show: config does no logging.
     """
     p = Path(path).absolute()
     text = _read_text(p)
@@ -877,10 +875,6 @@ def load_config(path: str | Path, log_warnings: bool = True) -> CellConfig:
         raw["recipes"] = parse_recipes_csv(csv_text, csv_path)
     config = parse_config(raw, p)
     config._source = ConfigSource(p, text, csv_path, csv_text)
-    if log_warnings:
-        log = structlog.get_logger()
-        for warning in layout_warnings(config):
-            log.warning("config_warning", path=str(p), warning=warning)
     return config
 
 
@@ -912,7 +906,7 @@ def reload_recipes(running: CellConfig) -> RecipeReload:
     src = running.source
     if src is None:
         raise ConfigError("<config>", ["the running config was built in code: no file to reload"])
-    new = load_config(src.path, log_warnings=False)
+    new = load_config(src.path)
     new_src = new.source
     assert new_src is not None
     if not new.recipes:

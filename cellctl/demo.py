@@ -99,7 +99,7 @@ def closed_loop_reference(work_dir: Path, extra_toml: str = "") -> CellConfig:
     text = reference_config_path().read_text(encoding="utf-8")
     path.write_text(text.rstrip("\n") + "\n" + tool_markers_toml() + extra_toml,
                     encoding="utf-8")
-    return load_config(path, log_warnings=False)
+    return load_config(path)
 
 
 def with_tool_markers(base: CellConfig,

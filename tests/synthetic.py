@@ -179,7 +179,7 @@ class SyntheticCell:
 
 
 def example_config() -> CellConfig:
-    return load_config(example_config_path(), log_warnings=False)
+    return load_config(example_config_path())
 
 
 def main(argv: list[str]) -> int:

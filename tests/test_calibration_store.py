@@ -26,7 +26,7 @@ from cellctl.transform import Transform
 
 @pytest.fixture(scope="module")
 def cfg() -> CellConfig:
-    return load_config(example_config_path(), log_warnings=False)
+    return load_config(example_config_path())
 
 
 @pytest.fixture(scope="module")

@@ -34,7 +34,7 @@ def cell_config(work: Path, tool: bool) -> CellConfig:
     """The reference cell, fast, with (or without) the demo's tool markers in its TOML."""
     work.mkdir(exist_ok=True)
     cfg = (closed_loop_reference(work, VERIFY) if tool
-           else load_config(example_config_path(), log_warnings=False))
+           else load_config(example_config_path()))
     return cfg.model_copy(update={  # the replay needs none of these
         "solver": cfg.solver.model_copy(update={"calibration_frames": 40}),
         "robot": cfg.robot.model_copy(update={"speed": 1000.0, "home_speed": 1000.0}),

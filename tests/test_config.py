@@ -160,7 +160,7 @@ def test_rtu_refuses_the_broadcast_unit_id(tmp_path: Path) -> None:
 
 
 def test_recording_keys_and_their_check(tmp_path: Path) -> None:
-    rec = load_config(example_config_path(), log_warnings=False).recording
+    rec = load_config(example_config_path()).recording
     assert (rec.split_mb, rec.split_hours, rec.keep_files, rec.keep_gb) == (512, 8.0, 500, 64.0)
     assert (rec.split_bytes, rec.keep_bytes) == (512 * 2**20, 64 * 2**30)
     text = _example_text().replace("keep_gb = 64.0", "keep_gb = 0.25", 1)
@@ -267,7 +267,7 @@ def test_csv_and_toml_recipes_together_or_missing_csv(tmp_path: Path) -> None:
 
 
 def test_ambiguity_warning_fires_for_symmetric_layouts_only() -> None:
-    cfg = load_config(EXAMPLE, log_warnings=False)
+    cfg = load_config(EXAMPLE)
     warnings = layout_warnings(cfg)
     flagged = {w.split(":")[0] for w in warnings}
     assert flagged == {"calibration.rod"} | {

@@ -41,13 +41,12 @@ def _write(tmp_path: Path, text: str) -> Path:
 def test_a_value_of_the_wrong_type_is_refused_naming_key_and_type(
         tmp_path: Path, text: str, key: str, says: str) -> None:
     with pytest.raises(ConfigError) as err:
-        load_config(_write(tmp_path, text), log_warnings=False)
+        load_config(_write(tmp_path, text))
     assert says in err.value.problems[0] and err.value.problems[0].startswith(f"{key}: ")
 
 
 def test_an_integer_is_still_a_number(tmp_path: Path) -> None:
-    cfg = load_config(_write(tmp_path, "[plc]\nwatchdog = 1\n[limits]\nx = [-5, 5]"),
-                      log_warnings=False)
+    cfg = load_config(_write(tmp_path, "[plc]\nwatchdog = 1\n[limits]\nx = [-5, 5]"))
     assert cfg.plc.watchdog == 1.0 and cfg.limits.x == (-5, 5)
 
 

@@ -32,7 +32,7 @@ RECIPE = 103
 
 @pytest.fixture
 def example() -> CellConfig:
-    return load_config(example_config_path(), log_warnings=False)
+    return load_config(example_config_path())
 
 
 @pytest.fixture

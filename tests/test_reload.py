@@ -78,7 +78,7 @@ def fast_config(tmp_path: Path) -> CellConfig:
     """The fast cell on its default ports: what the simulators are made for (home speed)."""
     path = tmp_path / "fast.toml"
     path.write_text(cell_text(None, tmp_path), encoding="utf-8")
-    return load_config(path, log_warnings=False)
+    return load_config(path)
 
 
 def edit(path: Path, old: str, new: str) -> None:
@@ -112,7 +112,7 @@ async def running_cell(tmp_path: Path, *, csv: bool = False) -> AsyncIterator[Ce
     sims = await Sims.start(fast_config(tmp_path), speed_scale=1.0, rate_hz=200.0)
     config = tmp_path / "cell.toml"
     config.write_text(cell_text(sims, tmp_path, csv=csv), encoding="utf-8")
-    cfg = load_config(config, log_warnings=False)
+    cfg = load_config(config)
     runtime = CellRuntime(cfg, state_dir=tmp_path / "state", log_dir=tmp_path / "logs")
     try:
         await runtime.start()
@@ -148,12 +148,12 @@ async def start_cycle(cell: Cell, code: int) -> None:
 def test_restart_keys_name_what_a_reload_does_not_apply(tmp_path: Path) -> None:
     path = tmp_path / "cell.toml"
     path.write_text(cell_text(None, tmp_path), encoding="utf-8")
-    running = load_config(path, log_warnings=False)
+    running = load_config(path)
     edit(path, "poll_period = 0.02", "poll_period = 0.05")
     edit(path, 'name = "reference-cell"', 'name = "cell-3"')
     edit(path, "G = [0.0, 250.0, 0.0]", "G = [0.0, 260.0, 0.0]")
     edit(path, "height = 150.0", "height = 170.0")  # a recipe: not a restart key
-    assert restart_keys(running, load_config(path, log_warnings=False)) == [
+    assert restart_keys(running, load_config(path)) == [
         "cell.name", "plc.poll_period", "calibration.rod"]
     # a key written out with its default value is no change
     edit(path, "frame_timeout = 0.5", "frame_timeout = 0.5\nreconnect_min = 0.1")
@@ -165,10 +165,10 @@ def test_the_new_table_is_checked_against_the_running_config(tmp_path: Path) -> 
     the ratio in force is the running one (a restart key)."""
     path = tmp_path / "cell.toml"
     path.write_text(cell_text(None, tmp_path), encoding="utf-8")
-    running = load_config(path, log_warnings=False)
+    running = load_config(path)
     edit(path, "collinear_ratio = 0.15", "collinear_ratio = 0.01")
     append(path, NEW_RECIPE.replace("C = [30.0, 150.0, 0.0]", "C = [30.0, 8.0, 0.0]"))
-    load_config(path, log_warnings=False)  # valid as a file of its own
+    load_config(path)  # valid as a file of its own
     with pytest.raises(ConfigError) as err:
         reload_recipes(running)
     assert err.value.path == str(path)
@@ -180,7 +180,7 @@ def test_the_new_table_is_checked_against_the_running_config(tmp_path: Path) -> 
 def test_a_reload_keeps_the_running_sections_and_the_start_up_text(tmp_path: Path) -> None:
     path = tmp_path / "cell.toml"
     path.write_text(cell_text(None, tmp_path), encoding="utf-8")
-    running = load_config(path, log_warnings=False)
+    running = load_config(path)
     edit(path, "poll_period = 0.02", "poll_period = 0.05")
     append(path, NEW_RECIPE)
     reload = reload_recipes(running)
@@ -200,7 +200,7 @@ def test_a_reload_checks_the_layouts_of_the_recipes_it_changes_only(
     not walked again. A warning that an added recipe brings is reported all the same."""
     path = tmp_path / "cell.toml"
     path.write_text(cell_text(None, tmp_path), encoding="utf-8")
-    running = load_config(path, log_warnings=False)
+    running = load_config(path)
     edit(path, "height = 150.0", "height = 170.0")  # recipe 103 changed, its layout not
     append(path, NEW_RECIPE.replace("A = [-120.0, 0.0, 0.0]", "A = [-140.0, 0.0, 0.0]")
            .replace("C = [30.0, 150.0, 0.0]", "C = [0.0, 150.0, 0.0]"))  # isosceles: a warning
@@ -350,7 +350,7 @@ def test_a_reloaded_table_is_in_the_metadata_of_the_next_file(tmp_path: Path) ->
     """Every split file repeats the run metadata: after a reload, with the table in force."""
     path = tmp_path / "cell.toml"
     path.write_text(cell_text(None, tmp_path), encoding="utf-8")
-    running = load_config(path, log_warnings=False)
+    running = load_config(path)
     append(path, NEW_RECIPE)
     new = reload_recipes(running).config
     recorder = Recorder(tmp_path / "logs", RunMetadata.for_run(
@@ -388,7 +388,7 @@ def test_the_unit_reloads_with_sighup_to_the_main_process() -> None:
 
 
 async def test_sighup_to_cellctl_run_reloads_and_notifies(tmp_path: Path) -> None:
-    sims = await Sims.start(load_config(EXAMPLE, log_warnings=False), speed_scale=5.0,
+    sims = await Sims.start(load_config(EXAMPLE), speed_scale=5.0,
                             rate_hz=200.0)
     notify = tmp_path / "notify.sock"
     sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
@@ -429,7 +429,7 @@ async def test_sighup_to_cellctl_run_reloads_and_notifies(tmp_path: Path) -> Non
         assert sent * 1e6 <= usec <= messages[reloading][0] * 1e6
         assert "in force" in messages[again][1]
         # the next START takes the new valve code
-        cfg = load_config(config, log_warnings=False)
+        cfg = load_config(config)
         op = Operator(sims, cfg, np.random.default_rng(1), say=lambda _: None)
         await op.calibrate()
         report = await op.cycle(1, 1, NEW)

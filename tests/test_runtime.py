@@ -54,7 +54,7 @@ def fast(cfg: CellConfig) -> CellConfig:
 
 @pytest.fixture
 def base() -> CellConfig:
-    return fast(load_config(example_config_path(), log_warnings=False))
+    return fast(load_config(example_config_path()))
 
 
 @pytest.fixture

@@ -51,7 +51,7 @@ def fast(cfg: CellConfig, calibration_frames: int = 20, **recording: Any) -> Cel
 
 @pytest.fixture
 def base() -> CellConfig:
-    return load_config(example_config_path(), log_warnings=False)
+    return load_config(example_config_path())
 
 
 @pytest.fixture

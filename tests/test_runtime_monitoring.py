@@ -39,7 +39,7 @@ def monitored(cfg: CellConfig) -> CellConfig:
 
 @pytest.fixture
 async def cell(tmp_path: Path) -> AsyncIterator[SimCell]:
-    base = monitored(fast(load_config(example_config_path(), log_warnings=False)))
+    base = monitored(fast(load_config(example_config_path())))
     async with sim_cell(base, state_dir=tmp_path / "state", log_dir=tmp_path / "logs",
                         speed_scale=1.0, rate_hz=200.0, say=lambda _: None) as c:
         yield c

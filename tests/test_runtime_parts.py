@@ -34,7 +34,7 @@ HOME = Oat(0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 
 @pytest.fixture
 def cfg() -> CellConfig:
-    return load_config(example_config_path(), log_warnings=False)
+    return load_config(example_config_path())
 
 
 @pytest.fixture

@@ -268,7 +268,7 @@ def cell_config(tmp_path: Path, state_dir: str, log_dir: str) -> CellConfig:
     path = tmp_path / "etc" / "cell.toml"
     path.parent.mkdir(exist_ok=True)
     path.write_text(f'[cell]\nstate_dir = "{state_dir}"\nlog_dir = "{log_dir}"\n')
-    return load_config(path, log_warnings=False)
+    return load_config(path)
 
 
 def test_relative_dirs_go_under_the_units_directories(tmp_path: Path) -> None:

@@ -30,14 +30,13 @@ def recording_problem(path: Path) -> str | None:
 
 
 def load_config_or_explain(
-    path: str | Path, headline: str = "{path}: INVALID", log_warnings: bool = False,
-    json_errors: bool = False,
+    path: str | Path, headline: str = "{path}: INVALID", json_errors: bool = False,
 ) -> CellConfig | None:
     """The config, or None after printing to stderr what is wrong and where (exit 2):
     one line for one problem, else the headline and a line per problem. `json_errors`
     (a command's --json): the problems also go to stdout as one JSON object."""
     try:
-        return load_config(path, log_warnings=log_warnings)
+        return load_config(path)
     except ConfigError as err:
         if json_errors:
             print(json.dumps({"error": f"{err.path}: invalid cell config", "path": err.path,

@@ -159,7 +159,7 @@ async def demo(cycles: int, logs: Path, fault: FaultKind | None, seed: int,
     with log_file.open("w", encoding="utf-8") as stream, \
             tempfile.TemporaryDirectory(prefix="cellctl-demo-") as state:
         configure_logging("info", json=True, stream=stream)
-        base = (load_config(reference_config_path(), log_warnings=False) if open_loop
+        base = (load_config(reference_config_path()) if open_loop
                 else closed_loop_reference(Path(state)))
         if live:
             base = _with_live(base, live_port)

@@ -20,6 +20,7 @@ from typing import Any
 import structlog
 
 from cellctl.commands import load_config_or_explain
+from cellctl.config import layout_warnings
 from cellctl.io.plc_modbus import StatusBlock
 from cellctl.live import ListenError
 from cellctl.logs import LOG_LEVELS, configure_logging
@@ -38,10 +39,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: Any) -> int:
     configure_logging(args.log_level)
     cfg = load_config_or_explain(
-        args.config, "cellctl run: refusing to start, {path} is not a valid cell config:",
-        log_warnings=True)
+        args.config, "cellctl run: refusing to start, {path} is not a valid cell config:")
     if cfg is None:
         return 2
+    for warning in layout_warnings(cfg):
+        log.warning("config_warning", path=str(cfg.source.path) if cfg.source else None,
+                    warning=warning)
     return asyncio.run(serve(cfg))
 
 

@@ -287,7 +287,7 @@ def _scene_from_args(args: argparse.Namespace) -> Scene:
     rod, valve = CalibrationConfig().rod, DEFAULT_VALVE
     tool = None
     if args.config:
-        cfg = load_config(args.config, log_warnings=False)  # check-config and run warn
+        cfg = load_config(args.config)  # check-config and run warn
         rod = cfg.calibration.rod
         tool = cfg.tool.markers  # shown at home: this process cannot see a robot move
         if args.recipe is not None:

@@ -346,7 +346,7 @@ def add_cli(parser: argparse.ArgumentParser) -> None:
 
 def _sim_from_args(args: argparse.Namespace) -> PlcSim:
     # the layout warnings are check-config's and the controller's to log, once
-    cell = load_config(args.config, log_warnings=False) if args.config else None
+    cell = load_config(args.config) if args.config else None
     cfg = cell.plc if cell is not None else PlcConfig(port=5020)
     return PlcSim(
         closed_loop=cell is not None and cell.closed_loop,
