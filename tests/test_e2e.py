@@ -4,6 +4,7 @@ config refusal, systemd notify, SIGTERM mid-motion, kill -9 mid-cycle and the re
 from __future__ import annotations
 
 import asyncio
+import json
 import os
 import signal
 import socket
@@ -16,7 +17,7 @@ import numpy as np
 import pytest
 
 from cellctl.calibration_store import CALIBRATION_FILE
-from cellctl.config import CellConfig, example_config_path, load_config
+from cellctl.config import CellConfig, example_config_path, layout_warnings, load_config
 from cellctl.contract import Command, StatusBit
 from cellctl.demo import Operator, Sims
 from cellctl.record import schemas
@@ -130,6 +131,12 @@ async def test_sigterm_mid_motion_stops_robot_closes_recording_and_notifies(
     summaries = [m.json() for m in reader]
     assert reader.report.closed and not reader.report.damaged
     assert [s["result"] for s in summaries] == ["aborted"]
+    # the config's layout warnings are logged once at start-up, naming the file
+    lines = [json.loads(line) for line in (tmp_path / "run.log").read_text().splitlines()
+             if line.startswith("{")]  # fmt: skip
+    warned = [ln for ln in lines if ln.get("event") == "config_warning"]
+    assert sorted(ln["warning"] for ln in warned) == sorted(layout_warnings(example))
+    assert {ln["path"] for ln in warned} == {str(config)}
 
 
 async def test_kill_9_mid_cycle_then_restart_waits_for_reset(
