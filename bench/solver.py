@@ -192,7 +192,7 @@ def bench_cycle(rng: np.random.Generator, runs: int, strays: int = 5) -> None:
     cpu_med, cpu_peer_med = statistics.median(cpu), statistics.median(cpu_peer)
     print(f"  thread CPU time, medians: solve_cycle {cpu_med * 1e6:.0f} us, numpy Kabsch "
           f"{cpu_peer_med * 1e6:.0f} us; ratio {cpu_med / cpu_peer_med:.1f}x")  # fmt: skip
-    print(f"  solve_cycles, {len(many)} such windows together (replay --full): "
+    print(f"  solve_cycles, {len(many)} such windows together (batched, as replay --full): "
           f"{together / len(many) * 1e6:.0f} us a window ({together_cpu / len(many) * 1e6:.0f} us "
           f"thread CPU)")  # fmt: skip
     print(f"calibrate (K=100 frames, 4 markers + 1 stray): median "

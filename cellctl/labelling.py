@@ -330,8 +330,8 @@ def _ghost_problem(d: FloatArray, tol: float) -> str | None:
     )
 
 
-@functools.lru_cache(maxsize=INT_MASK_POINTS)
-def _bit_weights(n: int) -> IntArray:
+@functools.cache
+def _bit_weights(n: int) -> NDArray[np.int64]:
     """2**i for points i < n (n <= INT_MASK_POINTS): a boolean row `@` it is its bitset."""
     weights = np.left_shift(1, np.arange(n, dtype=np.int64))
     weights.flags.writeable = False

@@ -85,7 +85,9 @@ def kabsch_batch(
     u, s, vt = np.linalg.svd(h)
     v = np.swapaxes(vt, -1, -2)
     ut = np.swapaxes(u, -1, -2)
-    # Reflection fix: flip the least singular direction when det(V U^T) = -1.
+    # Reflection fix: flip the least singular direction when det(V U^T) = -1. h is finite
+    # (non-finite rows zeroed above), so d is +-1 to rounding, never NaN or 0: copysign is
+    # the sign.
     d = _det(v @ ut)
     v[..., :, 2] *= np.copysign(1.0, d)[..., None]
     r = v @ ut

@@ -39,12 +39,15 @@ T_C_V = Transform.from_rpy(*(AREA + np.array([60.0, -40.0, 0.0])), roll=2.0, pit
 
 def write_recipes_csv(cfg: CellConfig, path: Path) -> None:
     labels = sorted({label for r in cfg.recipes.values() for label in r.markers.labels})
+    rows = [r.model_dump() for r in cfg.recipes.values()]
+    # an optional column no recipe sets (None: the default) is left out, as a plant's would be
+    columns = [c for c in CSV_COLUMNS if any(fields[c] is not None for fields in rows)]
     with path.open("w", newline="", encoding="utf-8") as f:
         out = csv.writer(f, lineterminator="\n")
-        out.writerow([*CSV_COLUMNS, *(f"{label}_{a}" for label in labels for a in "xyz")])
-        for r in cfg.recipes.values():
-            fields = r.model_dump()
-            row = [v if isinstance(v, str) else f"{v:g}" for v in (fields[c] for c in CSV_COLUMNS)]
+        out.writerow([*columns, *(f"{label}_{a}" for label in labels for a in "xyz")])
+        for r, fields in zip(cfg.recipes.values(), rows, strict=True):
+            row = ["" if v is None else v if isinstance(v, str) else f"{v:g}"
+                   for v in (fields[c] for c in columns)]  # fmt: skip
             for label in labels:
                 point = r.markers.markers.get(label)
                 row += [f"{v:g}" for v in point] if point else ["", "", ""]
@@ -63,7 +66,7 @@ def noisy_frames(
 
 
 def main() -> None:
-    cfg = load_config(HERE / "cell.toml", log_warnings=False)
+    cfg = load_config(HERE / "cell.toml")
     rng = np.random.default_rng(SEED)
     sigma = cfg.solver.marker_sigma
     write_recipes_csv(cfg, HERE / "recipes.csv")

@@ -135,7 +135,8 @@ async def test_sigterm_mid_motion_stops_robot_closes_recording_and_notifies(
     lines = [json.loads(line) for line in (tmp_path / "run.log").read_text().splitlines()
              if line.startswith("{")]  # fmt: skip
     warned = [ln for ln in lines if ln.get("event") == "config_warning"]
-    assert sorted(ln["warning"] for ln in warned) == sorted(layout_warnings(example))
+    assert warned  # the reference cell's symmetric layouts are warned of
+    assert sorted(ln["warning"] for ln in warned) == sorted(layout_warnings(load_config(config)))
     assert {ln["path"] for ln in warned} == {str(config)}
 
 

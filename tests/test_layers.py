@@ -21,8 +21,8 @@ PURE = {"closed_loop", "config", "contract", "faults", "labelling", "layout", "r
 #: what the pure core may not import, of the project's parts and of the libraries
 IO_PARTS = {"audit", "calibration_store", "cli", "commands", "demo", "io", "live", "logs",
             "metrics", "record", "runtime", "sim", "systemd"}  # fmt: skip
-IO_LIBRARIES = {"asyncio", "mcap", "pymodbus", "selectors", "serial", "socket", "structlog",
-                "subprocess", "threading"}  # fmt: skip
+IO_LIBRARIES = {"asyncio", "logging", "mcap", "pymodbus", "selectors", "serial", "socket",
+                "structlog", "subprocess", "threading"}  # fmt: skip
 
 
 def _module(path: Path) -> str:
@@ -31,13 +31,14 @@ def _module(path: Path) -> str:
 
 
 def _imports(path: Path, at_import: bool = False) -> set[str]:
-    """The modules `path` imports: anywhere in it (a lazy import is a dependency too), or
-    with `at_import` only those its import runs (not inside a function)."""
+    """The modules `path` imports: anywhere in it (a lazy import is a dependency too, and a
+    string naming a module, as the CLI's command table does, is one), or with `at_import`
+    those its import runs, with the packages above them that Python imports first."""
     name = _module(path)
     package = name if path.name == "__init__.py" else name.rpartition(".")[0]
     found: set[str] = set()
     tree = ast.parse(path.read_text(encoding="utf-8"))
-    for node in _top_level(tree) if at_import else ast.walk(tree):
+    for node in _import_time(tree) if at_import else ast.walk(tree):
         if isinstance(node, ast.Import):
             found.update(a.name for a in node.names)
         elif isinstance(node, ast.ImportFrom):
@@ -49,22 +50,35 @@ def _imports(path: Path, at_import: bool = False) -> set[str]:
             # cellctl.live import listen` the package's name (the package, then)
             found.update(f"{base}.{a.name}" if f"{base}.{a.name}" in MODULES else base
                          for a in node.names)  # fmt: skip
+        elif (not at_import and isinstance(node, ast.Constant)
+              and isinstance(node.value, str) and node.value in MODULES):  # fmt: skip
+            found.add(node.value)  # importlib.import_module of a name in a table
+    if at_import:  # `import a.b.c` runs a and a.b first, unless this module is inside them
+        found |= {parent for m in found for parent in _parents(m)
+                  if not name.startswith(parent + ".")}  # fmt: skip
     return found
 
 
-def _top_level(tree: ast.Module) -> list[ast.stmt]:
-    """The statements a module's import runs, into its `if`s and `try`s, not its functions
-    nor `if TYPE_CHECKING:`."""
-    out: list[ast.stmt] = []
-    todo = list(tree.body)
+def _parents(module: str) -> list[str]:
+    parts = module.split(".")
+    return [".".join(parts[:k]) for k in range(1, len(parts))]
+
+
+def _import_time(tree: ast.Module) -> list[ast.AST]:
+    """The nodes a module's import runs: all but function bodies, the body of `if
+    TYPE_CHECKING:` (its else runs) and of `if __name__ == "__main__":`."""
+    out: list[ast.AST] = []
+    todo: list[ast.AST] = list(tree.body)
     while todo:
         node = todo.pop()
+        if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef | ast.Lambda):
+            continue
         out.append(node)
-        if isinstance(node, ast.If) and ast.unparse(node.test) != "TYPE_CHECKING":
-            todo += node.body + node.orelse
-        elif isinstance(node, ast.Try):
-            todo += node.body + node.orelse + node.finalbody
-            todo += [s for h in node.handlers for s in h.body]
+        if isinstance(node, ast.If) and ast.unparse(node.test) in (
+                "TYPE_CHECKING", "typing.TYPE_CHECKING", "__name__ == '__main__'"):
+            todo += node.orelse
+            continue
+        todo += ast.iter_child_nodes(node)
     return out
 
 
@@ -121,6 +135,10 @@ def test_only_the_cli_and_the_demo_sit_on_the_runtime() -> None:
     assert users <= {"runtime", "commands", "demo"}
 
 
+def test_the_runtime_sits_below_the_cli_and_beside_no_audit() -> None:
+    assert _offending({"runtime"}, {"audit", "commands", "cli", "demo", "sim"}) == []
+
+
 def test_the_file_format_knows_no_audit_and_no_runtime() -> None:
     assert _offending({"record"}, {"audit", "runtime", "states", "live", "metrics", "sim",
                                    "commands", "cli", "demo"}) == []  # fmt: skip
@@ -133,7 +151,9 @@ def test_the_simulators_are_used_only_by_the_demo_and_the_cli() -> None:
 
 def test_inside_the_runtime_imports_point_one_way() -> None:
     """core -> activities -> journal; core -> supervisor, monitoring; nothing imports core."""
-    inner = {m: {t for t in _own(i) if t.startswith("cellctl.runtime.")}
+    # the package itself is core (its __init__ re-exports CellRuntime)
+    inner = {m: {"cellctl.runtime.core" if t == "cellctl.runtime" else t for t in _own(i)
+                 if t.startswith("cellctl.runtime")} - {m}
              for m, i in GRAPH.items() if m.startswith("cellctl.runtime.")}  # fmt: skip
     allowed = {
         "cellctl.runtime.core": {"cellctl.runtime.activities", "cellctl.runtime.journal",

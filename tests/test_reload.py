@@ -157,7 +157,7 @@ def test_restart_keys_name_what_a_reload_does_not_apply(tmp_path: Path) -> None:
         "cell.name", "plc.poll_period", "calibration.rod"]
     # a key written out with its default value is no change
     edit(path, "frame_timeout = 0.5", "frame_timeout = 0.5\nreconnect_min = 0.1")
-    assert "mocap.reconnect_min" not in restart_keys(running, load_config(path, False))
+    assert "mocap.reconnect_min" not in restart_keys(running, load_config(path))
 
 
 def test_the_new_table_is_checked_against_the_running_config(tmp_path: Path) -> None:
